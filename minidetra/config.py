@@ -1,0 +1,211 @@
+"""Configuration: the toy world that makes the data, and the model presets `tiny` and `paper`.
+
+Everything is a frozen dataclass with commented fields (nanoGPT style). There are no globals, registries or
+string-eval tricks: a preset is a function that returns a config, and `dataclasses.replace` makes a variant
+(e.g. an ablation). `to_dict` / `from_dict` round-trip a config through JSON so that a checkpoint or a data
+manifest can carry the exact settings that produced it.
+
+Frames and units used throughout minidetra
+------------------------------------------
+* Ego frame of the last LiDAR sweep (t = 0): x forward, y left, z up, origin on the ground below the ego
+  vehicle's centre. Metres, radians (counter-clockwise from +x), seconds.
+* Time axis of the query/pose volumes: T = 1 + T_future steps; index 0 is the present (detection) and
+  1..T_future are the 2 Hz future waypoints at 0.5 s, 1.0 s, ..., 5.0 s.
+
+Shape legend (used in comments everywhere): B batch, P points, N objects/queries, F modes, T time steps,
+d width, M map tokens, K neighbours, H LiDAR sweeps, C channels, L x W BEV grid.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+
+# --------------------------------------------------------------------------------------------------------
+# The toy world (SPEC §5). These settings are written into every data manifest.
+# --------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class WorldConfig:
+    roi_half: float = 25.6            # targets are vehicles with |x|, |y| <= roi_half (metres, ego frame)
+    map_half: float = 60.0            # lanes are generated / kept within this half-extent around the ego
+    num_sweeps: int = 5               # H: LiDAR sweeps of history
+    sweep_dt: float = 0.1             # seconds between sweeps (10 Hz)
+    future_steps: int = 10            # T_future: 2 Hz waypoints over 5 s
+    future_dt: float = 0.5            # seconds between future waypoints
+    sim_dt: float = 0.1               # simulator integration step (seconds)
+    # LiDAR (a roof sensor, ray-cast)
+    lidar_height: float = 1.8         # sensor height above the ground (m)
+    lidar_beams: int = 24             # beams in elevation
+    lidar_elev_min_deg: float = -20.0
+    lidar_elev_max_deg: float = 2.0
+    lidar_azimuth_steps: int = 540    # rays per revolution
+    lidar_max_range: float = 40.0     # metres
+    lidar_range_noise: float = 0.02   # std of Gaussian range noise (m)
+    lidar_dropout: float = 0.1        # probability that a ray returns nothing
+    keep_half: float = 32.0           # points outside |x|,|y| <= keep_half are not stored (saves space)
+    # traffic
+    min_vehicles: int = 6
+    max_vehicles: int = 18
+    dynamic_threshold: float = 1.0    # an object is "dynamic" when it moves more than this over the horizon (m)
+
+    @property
+    def sweep_times(self) -> tuple[float, ...]:
+        """Time offsets of the H sweeps relative to the last one, oldest first (seconds, <= 0)."""
+        return tuple(round(-(self.num_sweeps - 1 - h) * self.sweep_dt, 6) for h in range(self.num_sweeps))
+
+
+# --------------------------------------------------------------------------------------------------------
+# The model (SPEC §2). `paper` holds the paper's sizes (AV2 settings); `tiny` shrinks them to train on 2 CPU
+# cores. Every field that differs says so in `tiny()`.
+# --------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LidarEncoderConfig:
+    roi_half: float = 40.0            # BEV grid covers [-roi_half, roi_half] in x and y (m)
+    voxel_size: float = 0.1           # m; L = W = 2 * roi_half / voxel_size
+    point_features: int = 4           # (x, y, z, t)
+    channels: int = 128               # C
+    pointnet_hidden: int = 32         # width of the per-point MLP's hidden layer
+    dynamic_kernels: int = 4          # K kernels mixed by attention in dynamic convolution (Chen et al. 2020)
+    se_reduction: int = 4             # squeeze-and-excitation bottleneck ratio
+    dropout: float = 0.1              # dropout in each residual layer
+    num_res_layers: int = 10          # residual layers; 0, 2, 4 downsample; outputs after 1, 3, 9 are kept
+    deform_heads: int = 8             # multi-scale deformable attention (fusion of the 3 scales)
+    deform_points: int = 4            # sampling points per head per level
+
+    @property
+    def grid_size(self) -> int:
+        return int(round(2 * self.roi_half / self.voxel_size))
+
+
+@dataclass(frozen=True)
+class MapEncoderConfig:
+    node_spacing: float = 3.0         # lane graph nodes every 3 m along centrelines
+    width: int = 128                  # d of map tokens
+    num_layers: int = 4               # graph message-passing layers
+    map_half: float = 60.0            # lane nodes farther than this from the ego are dropped
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    name: str = "paper"
+    lidar: LidarEncoderConfig = field(default_factory=LidarEncoderConfig)
+    map: MapEncoderConfig = field(default_factory=MapEncoderConfig)
+    d: int = 128                      # query width
+    num_queries: int = 400            # N (AV2)
+    num_modes: int = 6                # F
+    future_steps: int = 10            # T_future; T = 1 + future_steps
+    future_dt: float = 0.5            # seconds between future waypoints
+    num_blocks: int = 3               # B refinement blocks
+    heads: int = 8                    # attention heads in the refinement transformer
+    ffn_mult: int = 4                 # FFN hidden = ffn_mult * d
+    dropout: float = 0.0
+    lidar_offsets: int = 4            # l: deformable sampling offsets per query (LiDAR cross-attention)
+    map_neighbours: int = 4           # k nearest map tokens (map cross-attention)
+    header_channels: int = 128        # FPN / header width
+    header_tower_layers: int = 4      # conv layers in each header tower
+    nms_iou: float = 0.1
+    # attention order inside a block; letters: L LiDAR, M map, T time, F mode, O object
+    attention_order: str = "LMTFO"
+    # ablation switches (paper Table 4 and supplementary tables)
+    refine: bool = True               # False: every block is fed P^(0) (no pose refinement)
+    lidar_attention: str = "deformable"   # "deformable" | "global" | "none"
+    map_attention: str = "knn"            # "knn" | "global" | "none"
+    pose_init: str = "header"             # "header" | "grid"
+    query_modes: int | None = None        # F of the *query volume* (None: = num_modes); 1 for the F = 1 ablation
+    query_time: int | None = None         # T of the *query volume* (None: = 1 + future_steps); 1 for T = 1
+
+    @property
+    def T(self) -> int:
+        return 1 + self.future_steps
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    alpha: float = 0.1                # weight of L_for
+    beta: float = 0.01                # weight of L1 in L_det
+    gamma: float = 0.1                # weight of gIoU in L_det
+    focal_alpha: float = 0.25
+    focal_gamma: float = 2.0
+    tp_iou: float = 0.5               # forecasting loss only for matches with IoU > tp_iou
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 240_000
+    batch_size: int = 16
+    lr: float = 8e-4
+    weight_decay: float = 1e-4
+    grad_clip: float = 1.0
+    log_every: int = 10
+    ckpt_every: int = 1000
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+
+def paper() -> Config:
+    """The paper's sizes (Argoverse 2 settings, supplementary §A)."""
+    return Config()
+
+
+def tiny() -> Config:
+    """Sizes that train on 2 CPU cores. Differences from the paper, and why:
+
+    * RoI 51.2 m instead of 80 m and voxels of 0.4 m instead of 0.1 m (grid 128 x 128 instead of 800 x 800):
+      the toy world's targets live within 25.6 m of the ego, and a 128-cell grid keeps a forward+backward pass
+      well under a second.
+    * C = d = 64 channels instead of 128; N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
+    * Fewer heads and graph layers; batch 4 and a few thousand steps instead of batch 16 and 240k steps.
+    """
+    lidar = LidarEncoderConfig(roi_half=25.6, voxel_size=0.4, channels=64, pointnet_hidden=32,
+                               dynamic_kernels=4, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
+    mapc = MapEncoderConfig(width=64, num_layers=3, map_half=40.0)
+    model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=32, num_modes=6,
+                        future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=64,
+                        header_tower_layers=2)
+    train = TrainConfig(steps=3000, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
+                        log_every=10, ckpt_every=500, seed=0)
+    return Config(model=model, loss=LossConfig(), train=train)
+
+
+PRESETS = {"tiny": tiny, "paper": paper}
+
+
+def get_config(name: str) -> Config:
+    """Return the named preset ('tiny' or 'paper')."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown config preset {name!r}; choose one of {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def to_dict(cfg: Any) -> dict:
+    """A JSON-ready dict of a (nested) config dataclass."""
+    return dataclasses.asdict(cfg)
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """Inverse of `to_dict` for the dataclasses in this file; unknown keys are an error (not ignored)."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
+    kwargs = {}
+    for key, value in data.items():
+        sub = _NESTED.get((cls.__name__, key))
+        kwargs[key] = from_dict(sub, value) if sub is not None else value
+    return cls(**kwargs)
+
+
+_NESTED = {
+    ("Config", "model"): ModelConfig,
+    ("Config", "loss"): LossConfig,
+    ("Config", "train"): TrainConfig,
+    ("ModelConfig", "lidar"): LidarEncoderConfig,
+    ("ModelConfig", "map"): MapEncoderConfig,
+}
