@@ -28,25 +28,29 @@ from typing import Any
 @dataclass(frozen=True)
 class WorldConfig:
     roi_half: float = 25.6            # targets are vehicles with |x|, |y| <= roi_half (metres, ego frame)
-    map_half: float = 60.0            # lanes are generated / kept within this half-extent around the ego
+    map_half: float = 60.0            # lanes are kept within this half-extent around the ego (t = 0 frame);
+                                      # future waypoints beyond it are invalid (the vehicle left the map)
     num_sweeps: int = 5               # H: LiDAR sweeps of history
     sweep_dt: float = 0.1             # seconds between sweeps (10 Hz)
     future_steps: int = 10            # T_future: 2 Hz waypoints over 5 s
     future_dt: float = 0.5            # seconds between future waypoints
     sim_dt: float = 0.1               # simulator integration step (seconds)
+    warmup: float = 3.0               # seconds simulated before the first sweep, so traffic looks natural
+    world_half: float = 150.0         # roads reach this far from the world origin (m); the exported map is
+                                      # cut to map_half around the ego, so the ego's 5 s future stays on roads
     # LiDAR (a roof sensor, ray-cast)
     lidar_height: float = 1.8         # sensor height above the ground (m)
-    lidar_beams: int = 24             # beams in elevation
-    lidar_elev_min_deg: float = -20.0
+    lidar_beams: int = 12             # beams in elevation, evenly spaced (1 deg apart by default)
+    lidar_elev_min_deg: float = -9.0
     lidar_elev_max_deg: float = 2.0
-    lidar_azimuth_steps: int = 540    # rays per revolution
+    lidar_azimuth_steps: int = 300    # rays per revolution (1.2 deg); a car 20 m away gets ~20-70 points a sweep
     lidar_max_range: float = 40.0     # metres
     lidar_range_noise: float = 0.02   # std of Gaussian range noise (m)
     lidar_dropout: float = 0.1        # probability that a ray returns nothing
     keep_half: float = 32.0           # points outside |x|,|y| <= keep_half are not stored (saves space)
     # traffic
-    min_vehicles: int = 6
-    max_vehicles: int = 18
+    min_vehicles: int = 6             # other vehicles per world (besides the ego), about 20 % of them parked;
+    max_vehicles: int = 18            # drawn uniformly in [min, max], placed near the ego (a few may not fit)
     dynamic_threshold: float = 1.0    # an object is "dynamic" when it moves more than this over the horizon (m)
 
     @property
@@ -72,6 +76,10 @@ class LidarEncoderConfig:
     num_res_layers: int = 10          # residual layers; 0, 2, 4 downsample; outputs after 1, 3, 9 are kept
     deform_heads: int = 8             # multi-scale deformable attention (fusion of the 3 scales)
     deform_points: int = 4            # sampling points per head per level
+    point_offsets: bool = True        # append each point's offset from its voxel centre (VoxelNet); not in paper
+    dynamic_reduction: int = 4        # hidden width ratio of dynamic conv's attention MLP (Chen et al.: 4)
+    dynamic_temperature: float = 1.0  # softmax temperature of dynamic conv (Chen et al. anneal 30 -> 1)
+    fusion_ffn_mult: int = 4          # FFN width (x C) of the deformable fusion layer; the paper leaves it open
 
     @property
     def grid_size(self) -> int:
@@ -105,6 +113,7 @@ class ModelConfig:
     header_channels: int = 128        # FPN / header width
     header_tower_layers: int = 4      # conv layers in each header tower
     nms_iou: float = 0.1
+    pre_nms_topk: int = 1000          # header pixels per scene that enter NMS (the paper does not say)
     # attention order inside a block; letters: L LiDAR, M map, T time, F mode, O object
     attention_order: str = "LMTFO"
     # ablation switches (paper Table 4 and supplementary tables)
@@ -128,6 +137,12 @@ class LossConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     tp_iou: float = 0.5               # forecasting loss only for matches with IoU > tp_iou
+    # Hungarian matching cost weights (the paper does not give them): focal class cost + L1 + (-gIoU).
+    # L1 is in metres on (x, y, l, w) plus sin/cos of theta, so 0.2 makes a 5 m offset cost about as much
+    # as the whole range of the gIoU term.
+    match_cls: float = 1.0
+    match_l1: float = 0.2
+    match_giou: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -160,17 +175,21 @@ def tiny() -> Config:
     * RoI 51.2 m instead of 80 m and voxels of 0.4 m instead of 0.1 m (grid 128 x 128 instead of 800 x 800):
       the toy world's targets live within 25.6 m of the ego, and a 128-cell grid keeps a forward+backward pass
       well under a second.
-    * C = d = 64 channels instead of 128; N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
-    * Fewer heads and graph layers; batch 4 and a few thousand steps instead of batch 16 and 240k steps.
+    * C = 48 LiDAR/header channels and K = 2 dynamic-conv kernels instead of 128 and 4, d = 64 instead of 128
+      (keeps the shipped checkpoint under 10 MB); N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
+    * Fewer heads and graph layers; batch 4 and 1200 steps instead of batch 16 and 240k steps.
     """
-    lidar = LidarEncoderConfig(roi_half=25.6, voxel_size=0.4, channels=64, pointnet_hidden=32,
-                               dynamic_kernels=4, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
+    lidar = LidarEncoderConfig(roi_half=25.6, voxel_size=0.4, channels=48, pointnet_hidden=32,
+                               dynamic_kernels=2, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
     mapc = MapEncoderConfig(width=64, num_layers=3, map_half=40.0)
     model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=32, num_modes=6,
-                        future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=64,
-                        header_tower_layers=2)
-    train = TrainConfig(steps=3000, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
-                        log_every=10, ckpt_every=500, seed=0)
+                        future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=48,
+                        header_tower_layers=2, pre_nms_topk=256)
+    # 1200 steps of batch 4 take ~18 min on 2 CPU cores; the shipped checkpoint was trained on 512 generated scenes
+    # (data_tiny's 64 overfit: checkpoints/tiny/README.md). Every 2nd step is logged, so that a test can replay the
+    # first logged steps in a few seconds.
+    train = TrainConfig(steps=1200, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
+                        log_every=2, ckpt_every=300, seed=0)
     return Config(model=model, loss=LossConfig(), train=train)
 
 

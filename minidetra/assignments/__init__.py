@@ -1,0 +1,22 @@
+"""Classroom assignments: student versions of minidetra, graded by the tests (see docs/instructors.md).
+
+Solution regions in minidetra's source are boxed by nbgrader's markers (`### BEGIN SOLUTION <assignment>` /
+`### END SOLUTION`); `registry.py` lists the assignments. The command line:
+
+    python -m minidetra.assignments list
+    python -m minidetra.assignments make --out DIR [--only NAMES] [--force]
+    python -m minidetra.assignments grade [DIR] [--only NAMES] [--json OUT] [--junit OUT.xml] [--junit-dir DIR]
+    python -m minidetra.assignments audit [--restore-each]
+
+Files: `markers.py` (parse and rewrite regions), `registry.py` (the assignments), `make.py` (the student copy),
+`grade.py` (run the tests in a folder, score table, JSON / JUnit reports, the audit), `_pytest_driver.py`
+(the pytest process `grade` starts inside the graded folder).
+"""
+from minidetra.assignments.grade import GradeError, audit, format_table, grade, restore_each, write_junit
+from minidetra.assignments.make import collect_regions, make_student_version, read_manifest, repository_files
+from minidetra.assignments.markers import MarkerError, Region, parse_source, rewrite_source
+from minidetra.assignments.registry import ASSIGNMENTS, Assignment, Part, get_assignments, stub_message
+
+__all__ = ["ASSIGNMENTS", "Assignment", "GradeError", "MarkerError", "Part", "Region", "audit", "collect_regions",
+           "format_table", "get_assignments", "grade", "make_student_version", "parse_source", "read_manifest",
+           "repository_files", "restore_each", "rewrite_source", "stub_message", "write_junit"]

@@ -1,0 +1,165 @@
+"""Checkpoints: the weights, the exact config that built them, and everything needed to resume training.
+
+A checkpoint is one `torch.save` file holding plain data only (tensors, dicts, lists, numbers, strings), so it
+is read back with `torch.load(..., weights_only=True)`: loading a file never runs code from it.
+
+Contents (a dict):
+
+* ``format_version`` -- `CHECKPOINT_FORMAT`; a file written by another version is refused.
+* ``config`` -- the full `minidetra.config.Config` as a dict (`to_dict`); the model is rebuilt from it, so a
+  checkpoint is self-describing (`load_model` needs no preset name).
+* ``model`` -- the model's `state_dict()` (weights and BatchNorm statistics).
+* ``step`` -- optimisation steps done so far.
+* ``optimizer``, ``scheduler`` -- their `state_dict()`s, or None for a weights-only checkpoint.
+* ``rng`` -- ``{"torch": torch.get_rng_state()}``: the global torch generator that dropout draws from, so that a
+  resumed run continues with exactly the random numbers the uninterrupted run would have drawn.
+
+Every problem is reported as a `CheckpointError` with one line naming the file and what is wrong: the file is
+missing or corrupt, it has another format version, or its config does not match its weights (missing or
+unexpected parameters, or a parameter of another shape).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from minidetra.config import Config, from_dict, to_dict
+
+CHECKPOINT_FORMAT = 1
+_REQUIRED_KEYS = ("format_version", "config", "model", "step")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used; the message is one line naming the file and the problem."""
+
+
+def save_checkpoint(path: str | os.PathLike, model: nn.Module, cfg: Config, step: int,
+                    optimizer: torch.optim.Optimizer | None = None,
+                    scheduler: Any | None = None) -> None:
+    """Write a checkpoint to `path` (atomically: a half-written file never replaces a good one).
+
+    Args:
+        path: destination file (parent folders are created).
+        model: the model whose `state_dict()` is stored.
+        cfg: the full config the model was built from.
+        step: optimisation steps done.
+        optimizer, scheduler: stored when given, for `--resume`.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "format_version": CHECKPOINT_FORMAT,
+        "config": to_dict(cfg),
+        "model": model.state_dict(),
+        "step": int(step),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "scheduler": scheduler.state_dict() if scheduler is not None else None,
+        "rng": {"torch": torch.get_rng_state()},
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """Read and validate a checkpoint file; returns its dict with ``config`` parsed into a `Config`.
+
+    Raises:
+        CheckpointError: missing or unreadable file, wrong format version, missing entries or a stored config
+            this version of minidetra does not understand.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises many kinds (zip, pickle, EOF) for a damaged file
+        first_line = (str(err).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {first_line})") from None
+    if not isinstance(data, dict):
+        raise CheckpointError(f"{path}: not a minidetra checkpoint (holds a {type(data).__name__}, not a dict)")
+    missing = [k for k in _REQUIRED_KEYS if k not in data]
+    if missing:
+        raise CheckpointError(f"{path}: not a minidetra checkpoint (missing entries {missing})")
+    if data["format_version"] != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: checkpoint format version {data['format_version']!r}, "
+                              f"this minidetra reads version {CHECKPOINT_FORMAT}")
+    try:
+        data["config"] = from_dict(Config, data["config"])
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(f"{path}: stored config does not fit this minidetra ({err})") from None
+    return data
+
+
+def check_weights_match(path: str | os.PathLike, model: nn.Module, state: dict[str, torch.Tensor]) -> None:
+    """Raise a one-line `CheckpointError` unless `state` has exactly the keys and shapes of `model`'s weights."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong_shape = [k for k in expected if k in state and tuple(state[k].shape) != tuple(expected[k].shape)]
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing (e.g. {missing[0]!r})")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected (e.g. {unexpected[0]!r})")
+    if wrong_shape:
+        k = wrong_shape[0]
+        problems.append(f"{len(wrong_shape)} of another shape (e.g. {k!r}: stored {tuple(state[k].shape)}, "
+                        f"config gives {tuple(expected[k].shape)})")
+    if problems:
+        raise CheckpointError(f"{path}: config does not match the weights: " + "; ".join(problems) + " parameters")
+
+
+def load_model(path: str | os.PathLike) -> tuple[nn.Module, Config, dict]:
+    """Rebuild the `DeTra` model a checkpoint describes and load its weights.
+
+    Returns:
+        (model in eval mode, its Config, the raw checkpoint dict (step, optimizer state, ...)).
+    """
+    from minidetra.model.detra import DeTra  # local import: the model package imports heavy pieces
+
+    data = read_checkpoint(path)
+    cfg: Config = data["config"]
+    try:
+        model = DeTra(cfg.model)
+    except Exception as err:
+        raise CheckpointError(f"{path}: stored config does not build a model ({type(err).__name__}: {err})") from None
+    check_weights_match(path, model, data["model"])
+    model.load_state_dict(data["model"])
+    model.eval()
+    return model, cfg, data
+
+
+def restore_training_state(path: str | os.PathLike, data: dict, model: nn.Module,
+                           optimizer: torch.optim.Optimizer, scheduler: Any) -> int:
+    """Load weights, optimizer, scheduler and RNG state from a checkpoint dict read by `read_checkpoint`.
+
+    Returns:
+        The step to continue from.
+    """
+    check_weights_match(path, model, data["model"])
+    if data.get("optimizer") is None or data.get("scheduler") is None:
+        raise CheckpointError(f"{path}: weights-only checkpoint (no optimizer/scheduler state), cannot resume")
+    model.load_state_dict(data["model"])
+    try:
+        optimizer.load_state_dict(data["optimizer"])
+        scheduler.load_state_dict(data["scheduler"])
+    except (ValueError, KeyError, RuntimeError) as err:
+        first_line = (str(err).strip().splitlines() or [""])[0]
+        raise CheckpointError(f"{path}: optimizer state does not fit the model ({first_line})") from None
+    rng = data.get("rng") or {}
+    if "torch" in rng:
+        torch.set_rng_state(rng["torch"])
+    return int(data["step"])
+
+
+def export_weights(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Write a weights-only copy of checkpoint `src` to `dst`: weights, full config, format version and step;
+    no optimizer / scheduler state (a shipped model a third of the size; it loads with `load_model`, but
+    `--resume` refuses it)."""
+    model, cfg, data = load_model(src)
+    save_checkpoint(dst, model, cfg, data["step"])

@@ -1,0 +1,198 @@
+"""The command line: `python -m minidetra COMMAND ...` (SPEC §8, the public contract).
+
+Commands (each is one `_add_<command>` function that registers a sub-parser and points it at a `run_<command>`;
+later issues add `train`, `evaluate`, `bench` the same way, by appending to `COMMANDS`):
+
+    python -m minidetra generate-data --split {train,val,test} --scenes N --seed S --out DIR [--workers 1]
+    python -m minidetra check-data DIR
+    python -m minidetra render SCENE.npz --out PNG
+
+Errors about data are one line on stderr, `error: <file>: <problem>`, and exit status 1.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from minidetra.config import WorldConfig
+from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, check_data, new_manifest, read_manifest,
+                               save_scene, scene_file_name, scene_seed, write_manifest)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# generate-data
+# ------------------------------------------------------------------------------------------------------------
+def _generate_one(job: tuple[str, int, int, WorldConfig]) -> dict:
+    """Generate and save one scene; returns its manifest entry. Top-level so worker processes can run it."""
+    from minidetra.sim import generate_scene          # lazy: the other commands do not need the simulator
+    path, index, seed, world = job
+    sha = save_scene(path, generate_scene(seed, world))
+    return {"name": scene_file_name(index), "seed": seed, "sha256": sha}
+
+
+def run_generate_data(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    if args.scenes < 0 or args.seed < 0 or args.workers < 1:
+        raise SystemExit("error: --scenes and --seed must be >= 0 and --workers >= 1")
+    out: Path = args.out
+    world = WorldConfig()
+    manifest_path = out / MANIFEST_NAME
+    if manifest_path.exists():
+        manifest = read_manifest(out)
+        if manifest["generator"]["world"] != dataclasses.asdict(world):
+            raise DataError(manifest_path, "was generated with other world settings; use a new --out folder")
+    else:
+        manifest = new_manifest(world)
+    split_dir = out / args.split
+    existing = sorted(split_dir.glob("*.npz")) if split_dir.is_dir() else []
+    if (args.split in manifest["splits"] or existing) and not args.overwrite:
+        raise DataError(split_dir, f"split '{args.split}' already exists; pass --overwrite to replace it")
+    for path in existing:                              # --overwrite: the old split goes entirely
+        path.unlink()
+    split_dir.mkdir(parents=True, exist_ok=True)
+
+    jobs = [(split_dir / scene_file_name(i), i, scene_seed(args.seed, args.split, i), world)
+            for i in range(args.scenes)]
+    start = time.perf_counter()
+    bar = tqdm(total=len(jobs), desc=f"generate {args.split}", unit="scene", file=sys.stderr)
+    if args.workers == 1:
+        files = []
+        for job in jobs:
+            files.append(_generate_one(job))
+            bar.update()
+    else:
+        import multiprocessing
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            files = []
+            for entry in pool.imap(_generate_one, jobs):     # imap keeps the order of the jobs
+                files.append(entry)
+                bar.update()
+    bar.close()
+    manifest["splits"][args.split] = {"base_seed": args.seed, "num_scenes": len(files), "files": files}
+    write_manifest(out, manifest)
+    size = sum((split_dir / f["name"]).stat().st_size for f in files)
+    print(f"wrote {len(files)} {args.split} scenes ({size / 1e6:.1f} MB) to {split_dir} in "
+          f"{time.perf_counter() - start:.1f} s; manifest: {manifest_path}")
+    return 0
+
+
+def _add_generate_data(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("generate-data", help="simulate scenes of the toy world into a data folder",
+                       description="Simulate scenes with minidetra.sim and write DIR/SPLIT/scene_XXXXX.npz, "
+                                   "then record the split (seeds, checksums) in DIR/manifest.json.")
+    p.add_argument("--split", required=True, choices=SPLITS)
+    p.add_argument("--scenes", required=True, type=int, help="number of scenes N")
+    p.add_argument("--seed", required=True, type=int, help="base seed S of the split (scene seeds derive from it)")
+    p.add_argument("--out", required=True, type=Path, help="data folder DIR")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--overwrite", action="store_true", help="replace the split if DIR already holds it")
+    p.set_defaults(func=run_generate_data)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# check-data
+# ------------------------------------------------------------------------------------------------------------
+def run_check_data(args: argparse.Namespace) -> int:
+    summary = check_data(args.dir)
+    print(f"{args.dir}: ok (format version {summary['format_version']}, {summary['bytes'] / 1e6:.1f} MB)")
+    for split, s in summary["splits"].items():
+        print(f"  {split}: {s['scenes']} scenes, {s['objects']} objects, {s['points']} points")
+    return 0
+
+
+def _add_check_data(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check-data", help="verify a data folder against its manifest",
+                       description="Check the manifest, every scene's checksum and contents, and that no "
+                                   "scene is missing or unlisted. Exit 0 when sound, else 1 with one line.")
+    p.add_argument("dir", type=Path, help="data folder (holds manifest.json)")
+    p.set_defaults(func=run_check_data)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# render
+# ------------------------------------------------------------------------------------------------------------
+def run_render(args: argparse.Namespace) -> int:
+    import matplotlib
+    matplotlib.use("Agg")                               # files only, no display needed
+    import matplotlib.pyplot as plt
+
+    from minidetra.data.io import load_scene
+    from minidetra.viz import plot_scene
+
+    scene = load_scene(args.scene)
+    fig, ax = plt.subplots(figsize=(7, 7))
+    plot_scene(scene, ax, history=args.history, legend=True,
+               title=f"{args.scene.name}: {len(scene['boxes'])} vehicles")
+    fig.savefig(args.out, dpi=args.dpi, bbox_inches="tight")
+    plt.close(fig)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _add_render(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="draw a scene from above (BEV) into a PNG",
+                       description="Bird's-eye view of one scene: LiDAR sweeps, lanes, boxes, futures.")
+    p.add_argument("scene", type=Path, help="a scene file SCENE.npz")
+    p.add_argument("--out", required=True, type=Path, help="output picture (PNG)")
+    p.add_argument("--dpi", type=int, default=120)
+    p.add_argument("--history", action="store_true", help="also mark the past poses of each vehicle")
+    p.set_defaults(func=run_render)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# train / evaluate (issue 5): their parsers live beside their code, in minidetra/train.py and minidetra/evaluate.py
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    from minidetra.train import add_train_parser
+    add_train_parser(sub)
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    from minidetra.evaluate import add_evaluate_parser
+    add_evaluate_parser(sub)
+
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="speed and memory benchmarks (not tests)",
+                       description="Run minidetra's benchmarks; see `python -m minidetra.benchmarks --help`.")
+    p.add_argument("suites", nargs="*", metavar="SUITE", help="encoders, attention, model, metrics, data")
+
+    def run_bench(args: argparse.Namespace) -> int:
+        from minidetra.benchmarks.__main__ import main as bench_main
+        return bench_main(args.suites)
+
+    p.set_defaults(func=run_bench)
+
+
+def _add_ablate(sub: argparse._SubParsersAction) -> None:
+    from minidetra.ablations import add_ablate_parser
+    add_ablate_parser(sub)
+
+
+COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_generate_data, _add_check_data, _add_render,
+                                                                 _add_train, _add_evaluate, _add_bench, _add_ablate]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m minidetra",
+                                     description="minidetra: joint detection and forecasting (DeTra) at toy scale")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in COMMANDS:
+        add(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except DataError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:                              # e.g. an unreadable file or a full disk
+        print(f"error: {getattr(err, 'filename', None) or ''}: {err.strerror or err}", file=sys.stderr)
+        return 1

@@ -1,0 +1,127 @@
+"""Evaluating a checkpoint on a split: every block's detections and forecasts, the paper's metrics (paper §4
+"Metrics", Table 3; SPEC §4, §8).
+
+    python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json OUT] [--batch-size B]
+                                 [--baselines] [--timing]
+
+The model runs over the split in eval mode without gradients. Every entry of its ``blocks`` list (i = 0, the
+initial poses, to i = B) becomes per-scene prediction dicts -- scores = sigmoid(logits), mode probabilities =
+softmax(mode_logits), only the queries that exist (`query_valid`) -- and `minidetra.metrics.evaluate_blocks`
+scores them against the scenes' ground truth. The command prints the paper-style table (one row per block) and
+writes the JSON of SPEC §8: ``{"blocks": [{"block": 0, "ap@0.3": ..., ...}, ...], "final": {...}}`` with
+``null`` where a metric is not available (e.g. forecasting metrics when recall never reaches 80 %).
+
+Extensions of that JSON (keys added, none renamed): ``--timing`` adds ``"cum_time_ms"`` to every row (the forward
+time until that block's output, `minidetra.anytime`) and a ``"timing"`` entry (threads, scenes); ``--baselines``
+adds ``"baselines"``: the header with stationary futures, the constant-velocity cascade and the forecasting
+metrics on dynamic objects only (`minidetra.baselines`).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from minidetra.checkpoint import CheckpointError, load_model
+from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.map.lane_graph import LaneGraphTransform
+from minidetra.metrics import evaluate_blocks, format_table
+from minidetra.metrics.evaluate import merge_batches, predictions_from_output
+
+TARGET_KEYS = ("boxes", "futures", "future_valid", "dynamic", "history")   # what the metrics read of a scene
+
+
+@torch.no_grad()
+def predict_split(model: torch.nn.Module, dataset: SceneDataset, batch_size: int = 4,
+                  progress: bool = False) -> tuple[list[list[dict]], list[dict]]:
+    """Run `model` over every scene of `dataset`.
+
+    Returns:
+        predictions[i][s]: block i's prediction dict of scene s (boxes (N', 5), scores (N',), traj (N', F, Tf, 3),
+            mode_probs (N', F) as numpy, N' = the scene's valid queries);
+        targets[s]: scene s's ground-truth arrays (TARGET_KEYS).
+    """
+    from tqdm import tqdm
+
+    model.eval()
+    per_batch, targets = [], []
+    starts = range(0, len(dataset), batch_size)
+    for start in tqdm(starts, desc="evaluate", unit="batch", disable=not progress):
+        scenes = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
+        outputs = model(collate_scenes(scenes))
+        per_batch.append(predictions_from_output(outputs))
+        targets += [{k: s[k] for k in TARGET_KEYS} for s in scenes]
+    return merge_batches(per_batch), targets
+
+
+def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tiny", split: str = "val",
+                        batch_size: int = 4, progress: bool = False, baselines: bool = False,
+                        timing: bool = False) -> dict:
+    """Load a checkpoint, predict a split and compute every block's metrics (`evaluate_blocks`' dict).
+
+    baselines: also score the baselines of `minidetra.baselines` (key "baselines").
+    timing: also time every block exit (`minidetra.anytime.block_times`; rows gain "cum_time_ms").
+    """
+    model, cfg, _ = load_model(checkpoint)
+    dataset = SceneDataset(data_dir, split, transform=LaneGraphTransform(cfg.model.map))
+    predictions, targets = predict_split(model, dataset, batch_size, progress)
+    results = evaluate_blocks(predictions, targets, cfg)
+    scenes = [dataset[i] for i in range(len(dataset))] if (timing or baselines) else []
+    if timing:
+        from minidetra.anytime import add_block_times, block_times
+        add_block_times(results, block_times(model, scenes))
+    if baselines:
+        from minidetra.baselines import evaluate_baselines
+        results["baselines"] = evaluate_baselines(predictions, targets, [s["points"] for s in scenes], cfg)
+    return results
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """`python -m minidetra evaluate`: exit 0 when done, 1 with a one-line `error: ...` on stderr otherwise."""
+    try:
+        return _run_evaluate(args)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    if args.batch_size < 1:
+        raise SystemExit("error: --batch-size must be >= 1")
+    start = time.perf_counter()
+    results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, progress=True,
+                                  baselines=args.baselines, timing=args.timing)
+    print(format_table(results))
+    if args.timing:
+        t = results["timing"]
+        print(f"ms (cum.): forward time until each block's output, one scene per pass, mean of {t['scenes']} "
+              f"scenes, {t['threads']} thread(s)")
+    if args.baselines:
+        from minidetra.baselines import format_baselines
+        print("\n" + format_baselines(results))
+    print(f"({args.split} split of {args.data}, {time.perf_counter() - start:.1f} s)")
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="score a checkpoint on a split (every refinement block)",
+                       description="Run a checkpoint over a split and print detection, forecasting and joint "
+                                   "metrics for every block (rows), like the paper's Table 3.")
+    p.add_argument("--checkpoint", required=True, type=Path, help="a checkpoint file (e.g. RUN_DIR/last.pt)")
+    p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder (default data_tiny)")
+    p.add_argument("--split", default="val", help="split to evaluate (default val)")
+    p.add_argument("--json", type=Path, default=None, help="also write the metrics as JSON here")
+    p.add_argument("--batch-size", type=int, default=4, help="scenes per forward pass (default 4)")
+    p.add_argument("--baselines", action="store_true",
+                   help="also score the header + stationary and header + constant-velocity baselines")
+    p.add_argument("--timing", action="store_true",
+                   help="also time the forward pass up to each block (anytime prediction)")
+    p.set_defaults(func=run_evaluate)

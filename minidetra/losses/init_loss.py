@@ -1,0 +1,73 @@
+"""Initial pose loss L_init (paper §3.3 "Initial pose loss", supplementary §A "Initial pose header").
+
+The header predicts, on a BEV grid of h x w pixels, a score heatmap and 6 box parameters per pixel
+(dx, dy, log l, log w, sin theta, cos theta; see `minidetra.geometry.encode_box_params`).
+
+* Heatmap: binary focal loss against a target that is 1 at every pixel holding a ground-truth box centre and
+  0 elsewhere, summed over pixels and divided by the number of positive pixels (at least 1).
+* Boxes: IoU loss 1 - IoU(decoded box, ground-truth box) at each object's centre pixel, averaged over objects.
+
+L_init = focal + IoU loss. Objects whose centre falls outside the grid are ignored.
+
+Differences from the paper: when two objects share a pixel, each still supervises that pixel's box with its
+own box (the paper does not say). The IoU loss is blind to a heading flip (theta vs theta + pi, the same
+rectangle), as in the paper; the refinement blocks' L1 term on (sin, cos) fixes the direction.
+"""
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from minidetra.config import Config
+from minidetra.geometry import decode_box_vector, pixel_centres, points_to_pixels, rotated_iou
+from minidetra.losses.focal import sigmoid_focal_loss
+
+
+def heatmap_targets(gt_boxes: Tensor, gt_valid: Tensor, h: int, w: int,
+                    roi_half: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pixels of ground-truth centres on an (h, w) grid over [-roi_half, roi_half]^2.
+
+    gt_boxes (B, M, 5), gt_valid (B, M). Returns target (B, 1, h, w) float (1 at centre pixels), and per
+    object row (B, M), col (B, M) (long) and used (B, M) bool = valid and inside the grid.
+    """
+    B = gt_boxes.shape[0]
+    row, col, inside = points_to_pixels(gt_boxes[..., :2], h, w, roi_half)   # (B, M) each
+    used = gt_valid & inside
+    target = gt_boxes.new_zeros(B, 1, h, w)
+    batch_idx = torch.arange(B, device=gt_boxes.device)[:, None].expand_as(row)
+    target[batch_idx[used], 0, row[used], col[used]] = 1.0
+    return target, row, col, used
+
+
+def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> dict[str, Tensor]:
+    """L_init of the initial pose header.
+
+    header_outputs: {"heatmap": (B, 1, h, w) logits, "box_params": (B, 6, h, w)}; the grid covers
+    [-R, R]^2 with R = cfg.model.lidar.roi_half, rows along y, columns along x (docs/design.md).
+    batch: "boxes" (B, M, 5), "boxes_valid" (B, M).
+    Returns {"cls": focal term, "iou": IoU term, "loss": their sum, "num_pos": positive pixels}, all scalars.
+    """
+    heatmap, params = header_outputs["heatmap"], header_outputs["box_params"]
+    if heatmap.ndim != 4 or heatmap.shape[1] != 1:
+        raise ValueError(f"heatmap must be (B, 1, h, w), got {tuple(heatmap.shape)}")
+    B, _, h, w = heatmap.shape
+    if params.shape != (B, 6, h, w):
+        raise ValueError(f"box_params must be (B, 6, h, w) = {(B, 6, h, w)}, got {tuple(params.shape)}")
+    roi_half = cfg.model.lidar.roi_half
+    gt_boxes, gt_valid = batch["boxes"].to(heatmap.dtype), batch["boxes_valid"]
+    # 1) heatmap: focal loss against the centre-pixel target, normalised by the number of positives
+    target, row, col, used = heatmap_targets(gt_boxes, gt_valid, h, w, roi_half)   # (B, 1, h, w), (B, M) x 3
+    num_pos = target.sum()
+    cls = sigmoid_focal_loss(heatmap, target, cfg.loss.focal_alpha, cfg.loss.focal_gamma,
+                             reduction="sum") / num_pos.clamp_min(1.0)
+    # 2) boxes: decode the parameters at each object's centre pixel and compare with its box
+    b_idx, m_idx = used.nonzero(as_tuple=True)                              # (K,) each
+    if len(b_idx) == 0:
+        iou_loss = 0.0 * params.sum()
+    else:
+        r, c = row[b_idx, m_idx], col[b_idx, m_idx]                         # (K,) each
+        pixel_params = params[b_idx, :, r, c]                               # (K, 6)
+        centres = pixel_centres(h, w, roi_half, device=params.device, dtype=params.dtype)[r, c]   # (K, 2)
+        pred = decode_box_vector(pixel_params, centres)                     # (K, 5)
+        iou_loss = (1.0 - rotated_iou(pred, gt_boxes[b_idx, m_idx])).mean()
+    return {"cls": cls, "iou": iou_loss, "loss": cls + iou_loss, "num_pos": num_pos.detach()}

@@ -1,0 +1,276 @@
+"""Training DeTra end to end in one stage (paper §3.3 "Learning", §4 "Implementation details"; SPEC §3, §8).
+
+    python -m minidetra train --config {tiny,paper} --out RUN_DIR [--data DIR] [--steps N] [--resume]
+                              [--batch-size B] [--seed S]
+
+One step: a batch of scenes -> `DeTra` -> L = L_init + sum_i (L_det^(i) + alpha L_for^(i)) (`total_loss`) ->
+backward -> gradient clipping -> AdamW step -> cosine learning-rate decay. What the run leaves in RUN_DIR:
+
+* ``log.jsonl`` -- one JSON object per logged step: ``step`` (steps done), ``lr``, ``grad_norm``, ``elapsed_s``
+  and every loss term of `total_loss` ("init/cls", "block1/det_giou", ..., "total").
+* ``ckpt_XXXXXX.pt`` every ``ckpt_every`` steps and ``last.pt`` (the latest, also written at the end and on
+  Ctrl-C) -- see `minidetra.checkpoint`.
+* ``config.json`` -- the full config of the run.
+
+Reproducibility: the seed fixes the initial weights (torch's generator is seeded before the model is built),
+dropout (the same generator; its state is checkpointed) and the order of the scenes (`batch_indices` is a pure
+function of seed and step). Hence the same seed gives the same losses, and ``--resume`` continues exactly where
+the run stopped: the resumed steps produce the losses the uninterrupted run would have produced (on the same
+machine and thread count: float reductions are not bit-identical across thread counts).
+
+A non-finite loss term or gradient norm stops training with a `TrainingError` naming the step and the term;
+nothing after the last good checkpoint is saved.
+
+Differences from the paper: batch 4 and 1200 steps at `tiny` instead of batch 16 and 240k steps; AdamW's weight
+decay is applied to weight matrices and conv kernels only, not to biases, norms and the query parameters
+(the nanoGPT convention; the paper does not say). No learning-rate warm-up (the paper mentions none).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from minidetra.checkpoint import CheckpointError, read_checkpoint, restore_training_state, save_checkpoint
+from minidetra.config import Config, TrainConfig, get_config, to_dict
+from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.losses import total_loss
+from minidetra.map.lane_graph import LaneGraphTransform
+from minidetra.model.detra import DeTra
+
+LOG_NAME, LAST_NAME, CONFIG_NAME = "log.jsonl", "last.pt", "config.json"
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (non-finite loss, unusable run folder); the message is one line."""
+
+
+def build_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with weight decay on tensors of >= 2 dims (weights, kernels) and none on biases / norms / 1-D."""
+    decay = [p for p in model.parameters() if p.requires_grad and p.dim() >= 2 and not _is_query_param(model, p)]
+    ids = {id(p) for p in decay}
+    no_decay = [p for p in model.parameters() if p.requires_grad and id(p) not in ids]
+    return torch.optim.AdamW([{"params": decay, "weight_decay": cfg.weight_decay},
+                              {"params": no_decay, "weight_decay": 0.0}], lr=cfg.lr)
+
+
+def _is_query_param(model: nn.Module, p: torch.Tensor) -> bool:
+    """The learnable mode / time parameters of the query volume are embeddings: no weight decay."""
+    volume = getattr(model, "query_volume", None)
+    return volume is not None and any(p is q for q in volume.parameters())
+
+
+def cosine_schedule(optimizer: torch.optim.Optimizer, total_steps: int) -> torch.optim.lr_scheduler.LambdaLR:
+    """Learning rate lr * (1 + cos(pi * step / total_steps)) / 2: from lr at step 0 to 0 at the last step."""
+    def factor(step: int) -> float:
+        return 0.5 * (1.0 + math.cos(math.pi * min(step, total_steps) / max(total_steps, 1)))
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
+def batch_indices(step: int, num_scenes: int, batch_size: int, seed: int) -> list[int]:
+    """Scene indices of batch `step`: the scenes are read epoch after epoch, each epoch in a fresh random order.
+
+    A pure function of (step, num_scenes, batch_size, seed), so a resumed run reads the same batches. The
+    order of epoch e is a permutation drawn from a generator seeded with (seed, e). A batch may straddle two
+    epochs; it never holds a scene twice unless batch_size > num_scenes.
+    """
+    out = []
+    for k in range(step * batch_size, (step + 1) * batch_size):
+        epoch, pos = divmod(k, num_scenes)
+        g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+        out.append(int(torch.randperm(num_scenes, generator=g)[pos]))
+    return out
+
+
+class SceneCache:
+    """The training scenes with their lane graphs, loaded once and kept in memory (data_tiny is small)."""
+
+    def __init__(self, dataset: SceneDataset, limit: int | None = None) -> None:
+        self.dataset = dataset
+        self.size = len(dataset) if limit is None else min(limit, len(dataset))
+        self._scenes: dict[int, dict] = {}
+
+    def __len__(self) -> int:
+        return self.size
+
+    def batch(self, indices: list[int]) -> dict[str, Any]:
+        for i in indices:
+            if i not in self._scenes:
+                self._scenes[i] = self.dataset[i]
+        return collate_scenes([self._scenes[i] for i in indices])
+
+
+def first_non_finite(terms: dict[str, torch.Tensor]) -> str | None:
+    """Name of the first loss term (in `total_loss` order: components before sums) that is nan or inf."""
+    for name, value in terms.items():
+        if not bool(torch.isfinite(torch.as_tensor(value)).all()):
+            return name
+    return None
+
+
+def _log_record(step: int, lr: float, grad_norm: float, elapsed: float, terms: dict) -> dict:
+    rec: dict[str, Any] = {"step": step, "lr": lr, "grad_norm": grad_norm, "elapsed_s": round(elapsed, 3)}
+    rec.update({name: float(value) for name, value in terms.items()})
+    return rec
+
+
+def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", resume: bool = False,
+          stop_after: int | None = None, num_scenes: int | None = None, progress: bool = True) -> list[dict]:
+    """Train (or resume) a run; returns the log records written by this call.
+
+    Args:
+        cfg: the full config (model, loss, train); on resume it must equal the stored one.
+        out_dir: the run folder RUN_DIR.
+        data_dir: a data folder with a ``train`` split (default ``data_tiny``).
+        resume: continue from ``RUN_DIR/last.pt``.
+        stop_after: stop (with a checkpoint) after this many steps of this call -- an interruption, for tests
+            and for splitting a long run; the schedule still runs to ``cfg.train.steps``.
+        num_scenes: use only the first scenes of the split (overfitting checks).
+        progress: show the tqdm bar.
+    Raises:
+        TrainingError on a non-finite loss or gradient, or a run folder that does not fit the request.
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    tc = cfg.train
+    last = out / LAST_NAME
+    if resume and not last.is_file():
+        raise TrainingError(f"{last}: nothing to resume (no last.pt in the run folder)")
+    if not resume and last.exists():
+        raise TrainingError(f"{out}: already holds a run ({LAST_NAME}); pass --resume or choose a new --out")
+    out.mkdir(parents=True, exist_ok=True)
+
+    # 1) model, optimiser, schedule -- seeded, so the same seed gives the same initial weights
+    torch.manual_seed(tc.seed)
+    model = DeTra(cfg.model)
+    optimizer = build_optimizer(model, tc)
+    scheduler = cosine_schedule(optimizer, tc.steps)
+    start = 0
+    if resume:
+        data = read_checkpoint(last)
+        if data["config"] != cfg:
+            raise TrainingError(f"{last}: the run was trained with another config; resume it with the same "
+                                f"--config/--steps/--batch-size/--seed")
+        start = restore_training_state(last, data, model, optimizer, scheduler)
+    else:
+        (out / CONFIG_NAME).write_text(json.dumps(to_dict(cfg), indent=2))
+    # keep only the log lines up to the resumed step (a crash may have logged steps after the checkpoint)
+    log_path = out / LOG_NAME
+    old = [json.loads(line) for line in log_path.read_text().splitlines()] if resume and log_path.exists() else []
+    log_path.write_text("".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
+
+    # 2) data
+    scenes = SceneCache(SceneDataset(data_dir, "train", transform=LaneGraphTransform(cfg.model.map)), num_scenes)
+    if len(scenes) == 0:
+        raise TrainingError(f"{data_dir}: the train split holds no scenes")
+
+    end = tc.steps if stop_after is None else min(tc.steps, start + stop_after)
+    records: list[dict] = []
+    running = None
+    t0 = time.perf_counter()
+    bar = tqdm(total=tc.steps, initial=start, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
+    done = start   # steps whose update is applied
+    try:
+        with log_path.open("a") as log:
+            for step in range(start, end):
+                batch = scenes.batch(batch_indices(step, len(scenes), tc.batch_size, tc.seed))
+                model.train()
+                outputs = model(batch)
+                loss, terms = total_loss(outputs, batch, cfg)
+                bad = first_non_finite(terms)
+                if bad is not None:
+                    raise TrainingError(f"step {step + 1}: loss term '{bad}' is {float(terms[bad])}; stopping "
+                                        f"(last checkpoint: {last if last.exists() else 'none'})")
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                grad_norm = float(nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
+                if not math.isfinite(grad_norm):
+                    raise TrainingError(f"step {step + 1}: gradient norm is {grad_norm} (loss "
+                                        f"{float(terms['total']):.4g}); stopping (last checkpoint: "
+                                        f"{last if last.exists() else 'none'})")
+                lr = optimizer.param_groups[0]["lr"]
+                optimizer.step()
+                scheduler.step()
+                done = step + 1
+                running = float(terms["total"]) if running is None else 0.9 * running + 0.1 * float(terms["total"])
+                bar.update()
+                bar.set_postfix(loss=f"{running:.3f}")
+                if done % tc.log_every == 0 or done == end:
+                    rec = _log_record(done, lr, grad_norm, time.perf_counter() - t0, terms)
+                    records.append(rec)
+                    log.write(json.dumps(rec) + "\n")
+                    log.flush()
+                if done % tc.ckpt_every == 0:
+                    save_checkpoint(out / f"ckpt_{done:06d}.pt", model, cfg, done, optimizer, scheduler)
+                    save_checkpoint(last, model, cfg, done, optimizer, scheduler)
+    except KeyboardInterrupt:
+        print(f"interrupted after step {done}; saving {last}")   # fall through and save the steps done
+    finally:
+        bar.close()
+    if done > start and done % tc.ckpt_every != 0:
+        save_checkpoint(last, model, cfg, done, optimizer, scheduler)
+    return records
+
+
+# ------------------------------------------------------------------------------------------------------------
+# command line (registered in minidetra.cli)
+# ------------------------------------------------------------------------------------------------------------
+def config_from_args(args: argparse.Namespace) -> Config:
+    """The preset named by --config with the --steps / --batch-size / --seed overrides applied."""
+    cfg = get_config(args.config)
+    changes = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("seed", args.seed))
+               if v is not None}
+    for name, value in changes.items():
+        if value < (0 if name == "seed" else 1):
+            raise TrainingError(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'seed' else '>= 1'}")
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)) if changes else cfg
+
+
+def run_train(args: argparse.Namespace) -> int:
+    """`python -m minidetra train`: exit 0 when done, 1 with a one-line `error: ...` on stderr otherwise."""
+    try:
+        return _run_train(args)
+    except (TrainingError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+def _run_train(args: argparse.Namespace) -> int:
+    cfg = config_from_args(args)
+    if args.resume and (Path(args.out) / LAST_NAME).is_file():
+        stored = read_checkpoint(Path(args.out) / LAST_NAME)["config"]
+        if stored.model.name != cfg.model.name:
+            raise TrainingError(f"{Path(args.out) / LAST_NAME}: was trained with --config {stored.model.name}, "
+                                f"not {cfg.model.name}")
+        # flags left out on resume mean "as stored"
+        cfg = dataclasses.replace(stored, train=dataclasses.replace(
+            stored.train, **{k: getattr(cfg.train, k) for k, v in
+                             (("steps", args.steps), ("batch_size", args.batch_size), ("seed", args.seed))
+                             if v is not None}))
+    records = train(cfg, args.out, args.data, resume=args.resume)
+    final = f"; last loss {records[-1]['total']:.4f}" if records else ""
+    print(f"trained {cfg.model.name} to step {cfg.train.steps} in {args.out}{final}")
+    return 0
+
+
+def add_train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train DeTra on a data folder",
+                       description="Train the model end to end: AdamW, cosine decay, gradient clipping; logs every "
+                                   "loss term to RUN_DIR/log.jsonl, checkpoints to RUN_DIR/*.pt.")
+    p.add_argument("--config", required=True, choices=["tiny", "paper"], help="model/training preset")
+    p.add_argument("--out", required=True, type=Path, help="run folder RUN_DIR")
+    p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder (default data_tiny)")
+    p.add_argument("--steps", type=int, default=None, help="optimisation steps (default: the preset's)")
+    p.add_argument("--batch-size", type=int, default=None, help="scenes per batch (default: the preset's)")
+    p.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")
+    p.add_argument("--resume", action="store_true", help="continue RUN_DIR/last.pt exactly where it stopped")
+    p.set_defaults(func=run_train)

@@ -1,0 +1,110 @@
+"""Training and evaluation commands: overfitting a few scenes, exact resume, the non-finite stop, the CLI."""
+import dataclasses as dc
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+import minidetra.train as train_mod
+from minidetra.checkpoint import read_checkpoint
+from minidetra.cli import main
+from minidetra.config import tiny
+from minidetra.metrics.evaluate import RESULT_KEYS
+from minidetra.train import LAST_NAME, LOG_NAME, TrainingError, batch_indices, train
+
+DATA = Path(__file__).resolve().parents[1] / "data_tiny"
+
+
+def small_config(steps, **train_changes):
+    """tiny, narrowed so that a training step takes ~0.2 s on one core."""
+    cfg = tiny()
+    m = cfg.model
+    model = dc.replace(m, lidar=dc.replace(m.lidar, channels=16, pointnet_hidden=16, deform_heads=2),
+                       map=dc.replace(m.map, width=16, num_layers=1), d=32, heads=2, num_queries=16, num_modes=3,
+                       num_blocks=2, header_channels=16, header_tower_layers=1, pre_nms_topk=64)
+    tc = dc.replace(cfg.train, **{"steps": steps, "batch_size": 2, "log_every": 1, "ckpt_every": 1000, "lr": 2e-3,
+                                  **train_changes})
+    return dc.replace(cfg, model=model, train=tc)
+
+
+def test_batch_indices_are_epochs_of_permutations():
+    seen = [i for s in range(6) for i in batch_indices(s, 4, 2, seed=3)]      # 3 epochs of 4 scenes
+    for e in range(3):
+        assert sorted(seen[4 * e:4 * e + 4]) == [0, 1, 2, 3]
+    assert seen == [i for s in range(6) for i in batch_indices(s, 4, 2, seed=3)]
+    assert seen != [i for s in range(6) for i in batch_indices(s, 4, 2, seed=4)]
+
+
+def test_overfits_two_scenes(tmp_path):
+    cfg = small_config(steps=40)
+    records = train(cfg, tmp_path / "run", DATA, num_scenes=2, progress=False)
+    total = [r["total"] for r in records]
+    assert len(total) == 40
+    first, last = sum(total[:3]) / 3, sum(total[-3:]) / 3
+    assert last < 0.4 * first, (first, last)
+    assert records[-1]["block2/num_tp"] > 0                  # the blocks learn to localise (IoU > 0.5)
+    log = [json.loads(line) for line in (tmp_path / "run" / LOG_NAME).read_text().splitlines()]
+    assert log == records and {"init/cls", "block1/det_giou", "block2/for_nll", "lr"} <= set(log[0])
+    assert (tmp_path / "run" / LAST_NAME).is_file() and read_checkpoint(tmp_path / "run" / LAST_NAME)["step"] == 40
+
+
+def test_resume_equals_uninterrupted(tmp_path):
+    cfg = small_config(steps=6, ckpt_every=2)
+    cfg = dc.replace(cfg, model=dc.replace(cfg.model, dropout=0.1))          # resume must also restore the RNG
+    whole = train(cfg, tmp_path / "a", DATA, num_scenes=3, progress=False)
+    part1 = train(cfg, tmp_path / "b", DATA, num_scenes=3, stop_after=3, progress=False)
+    assert read_checkpoint(tmp_path / "b" / LAST_NAME)["step"] == 3
+    part2 = train(cfg, tmp_path / "b", DATA, num_scenes=3, resume=True, progress=False)
+    drop = ("elapsed_s",)
+    strip = [{k: v for k, v in r.items() if k not in drop} for r in part1 + part2]
+    assert strip == [{k: v for k, v in r.items() if k not in drop} for r in whole]   # same seed, same losses
+    a = read_checkpoint(tmp_path / "a" / LAST_NAME)["model"]
+    b = read_checkpoint(tmp_path / "b" / LAST_NAME)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "a" / "ckpt_000004.pt").is_file()
+    with pytest.raises(TrainingError, match="already holds a run"):
+        train(cfg, tmp_path / "a", DATA, num_scenes=3, progress=False)
+    with pytest.raises(TrainingError, match="another config"):
+        train(dc.replace(cfg, train=dc.replace(cfg.train, seed=5)), tmp_path / "b", DATA, resume=True, progress=False)
+
+
+def test_non_finite_loss_stops_with_a_clear_message(tmp_path, monkeypatch):
+    real = train_mod.total_loss
+    calls = {"n": 0}
+
+    def poisoned(outputs, batch, cfg):
+        loss, terms = real(outputs, batch, cfg)
+        calls["n"] += 1
+        if calls["n"] == 3:                                   # step 3: one forecasting term becomes nan
+            terms = {**terms, "block2/for_nll": torch.tensor(float("nan")), "total": torch.tensor(float("nan"))}
+            loss = loss * float("nan")
+        return loss, terms
+
+    monkeypatch.setattr(train_mod, "total_loss", poisoned)
+    with pytest.raises(TrainingError) as err:
+        train(small_config(steps=10), tmp_path / "run", DATA, num_scenes=2, progress=False)
+    msg = str(err.value)
+    assert "step 3" in msg and "'block2/for_nll'" in msg and "nan" in msg and "\n" not in msg
+    assert len((tmp_path / "run" / LOG_NAME).read_text().splitlines()) == 2    # nothing logged after step 2
+
+
+def test_train_and_evaluate_commands(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=2))   # a fast "tiny"
+    run = tmp_path / "run"
+    assert main(["train", "--config", "tiny", "--out", str(run), "--data", str(DATA), "--steps", "2",
+                 "--batch-size", "1"]) == 0
+    assert main(["train", "--config", "tiny", "--out", str(run), "--data", str(DATA)]) == 1
+    assert "already holds a run" in capsys.readouterr().err
+    out_json = tmp_path / "metrics.json"
+    assert main(["evaluate", "--checkpoint", str(run / LAST_NAME), "--data", str(DATA), "--split", "val",
+                 "--json", str(out_json)]) == 0
+    printed = capsys.readouterr().out
+    assert "i=0" in printed and "i=2" in printed and "AP@0.5" in printed
+    results = json.loads(out_json.read_text())
+    assert [r["block"] for r in results["blocks"]] == [0, 1, 2]
+    assert set(results["final"]) == set(RESULT_KEYS) and results["final"] == results["blocks"][-1]
+    for row in results["blocks"]:
+        assert all(row[k] is None or 0.0 <= row[k] <= 1.0 for k in ("ap@0.3", "ap@0.5", "ap@0.7"))
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt")]) == 1
+    assert "missing.pt: no such checkpoint file" in capsys.readouterr().err
