@@ -138,12 +138,17 @@ def _hull_area(points: Tensor) -> Tensor:
         side = _cross(rel.unsqueeze(3), rel.unsqueeze(2))                  # (P, Ki, Kj, Kr)
         ok = (side >= -(tol[:, None, None, None] * dist.unsqueeze(-1))).all(-1)   # (P, Ki, Kj)
         successor = torch.where(ok, dist, torch.full_like(dist, -1.0)).argmax(dim=-1)   # (P, K)
-        # walk from the leftmost point (always on the hull) until we are back; K steps at most
+        # walk from the leftmost point (always on the hull) until we are back; K steps at most. "Back" means
+        # at the start point *or at a copy of it*: boxes that share a corner (a box and its theta - pi copy,
+        # two nearly identical boxes) put two points on one spot, and the walk may return through the other
+        # one -- without this test it would go round the hull a second time and double the area.
         start = points[..., 0].argmin(dim=1)                               # (P,)
+        start_xy = points[rows, start]                                     # (P, 2)
         walk, done = [start], torch.zeros(P, dtype=torch.bool, device=points.device)
         for _ in range(K):
             nxt = torch.where(done, start, successor[rows, walk[-1]])      # (P,) stays at start once back
-            done = done | (nxt == start)
+            at_start = (points[rows, nxt] - start_xy).abs().amax(dim=-1) <= tol   # (P,) the start or its copy
+            done = done | at_start
             walk.append(nxt)
         walk.append(start)                                                 # closes the polygon if not yet back
         walk = torch.stack(walk, dim=1)                                    # (P, K + 2)

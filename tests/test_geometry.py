@@ -55,6 +55,35 @@ def test_iou_and_giou_match_shapely_on_random_pairs():
     np.testing.assert_allclose(rotated_giou(a.float(), b.float()).numpy(), ref[:, 1], atol=2e-6)
 
 
+def _degenerate_pairs(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs whose 8 corners hold near-duplicates -- the cases where gift wrapping can lap the hull twice:
+    a box and itself turned by 1e-6 rad, by pi (same rectangle, corners relabelled), a 1e-7 m shift, a box that
+    shares a corner with its neighbour, and a box nested in a larger one along the same axes."""
+    a = random_boxes(n, seed=seed)
+    near = a.clone(); near[:, 4] += 1e-6
+    flip = a.clone(); flip[:, 4] -= math.pi
+    shift = a.clone(); shift[:, 0] += 1e-7
+    corner = a.clone()                                                       # B's rear-right = A's front-left
+    c, s = torch.cos(a[:, 4]), torch.sin(a[:, 4])
+    corner[:, 0] += c * a[:, 2] - s * a[:, 3]
+    corner[:, 1] += s * a[:, 2] + c * a[:, 3]
+    nested = a.clone(); nested[:, 2:4] *= 0.5
+    big = a.clone(); big[:, 2:4] *= 1.0 + 1e-6
+    return (torch.cat([a, a, a, a, a, big]), torch.cat([near, flip, shift, corner, nested, a]))
+
+
+@pytest.mark.parametrize("dtype, atol", [(torch.float64, 1e-5), (torch.float32, 1e-4)])   # hull tolerance: 1e-5
+def test_giou_matches_shapely_on_near_coincident_flipped_and_corner_sharing_pairs(dtype, atol):
+    # Regression: the hull walk used to return through a copy of its start point and go round a second time,
+    # giving gIoU 0.5 for two (nearly) identical boxes.
+    a, b = _degenerate_pairs(60, seed=7)
+    ref = np.array([shapely_iou_giou(x, y) for x, y in zip(a, b)])          # (360, 2)
+    np.testing.assert_allclose(rotated_giou(a.to(dtype), b.to(dtype)).double().numpy(), ref[:, 1], atol=atol)
+    np.testing.assert_allclose(rotated_iou(a.to(dtype), b.to(dtype)).double().numpy(), ref[:, 0], atol=atol)
+    g = pairwise_rotated_giou(a[:60].to(dtype), b[60:120].to(dtype)).diagonal()   # the pi-flipped pairs
+    torch.testing.assert_close(g.double(), torch.ones(60, dtype=torch.float64), atol=atol, rtol=0)
+
+
 @pytest.mark.parametrize("a, b, expected", [
     ((1.0, 2.0, 4.0, 2.0, 0.3), (1.0, 2.0, 4.0, 2.0, 0.3), 1.0),           # identical
     ((0.0, 0.0, 4.0, 2.0, 0.0), (10.0, 0.0, 4.0, 2.0, 0.0), 0.0),          # disjoint
