@@ -41,9 +41,12 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from minidetra.metrics.evaluate import RESULT_KEYS, MetricsConfig, evaluate_split
-from minidetra.metrics.forecasting import METRIC_KEYS, forecasting_metrics
+from minidetra.geometry import wrap_angle
+from minidetra.metrics.bootstrap import percentile_intervals, resample_weights
+from minidetra.metrics.evaluate import MetricsConfig, point_metrics, with_intervals
+from minidetra.metrics.forecasting import METRIC_KEYS
 from minidetra.metrics.inputs import as_numpy
+from minidetra.metrics.statistics import SplitStatistics, as_metric, forecasting_samples, split_statistics
 
 
 @dataclass(frozen=True)
@@ -142,18 +145,30 @@ def cascade_prediction(detections: dict[str, Any], points: np.ndarray, future_st
             "mode_probs": np.ones((len(boxes), 1)), "speed": speeds}
 
 
-def bucket_metrics(predictions: list, targets: list, bucket: str = "dynamic") -> dict:
+def bucket_row(stats: SplitStatistics, bucket: str = "dynamic", weights: np.ndarray | None = None) -> dict:
     """Forecasting metrics of one bucket of objects ("dynamic" or "static") at the 80 % recall point.
 
-    Returns the keys of `METRIC_KEYS` (None when unavailable) and "num_objects" (true positives of the bucket).
+    stats: a block's `split_statistics`; weights: optional (R, S) bootstrap resamples, which add "ci".
+    Returns the keys of `METRIC_KEYS` (None when unavailable), "num_objects" (true positives of the bucket) and,
+    with weights, "ci": {key: [lo, hi] or None}.
     """
-    fc = forecasting_metrics(predictions, targets)
-    values = (fc.get("by_bucket") or {}).get(bucket) or {key: None for key in METRIC_KEYS}
-    return {**values, "num_objects": fc["num_objects"][bucket]}
+    point = forecasting_samples(stats, np.ones((1, stats.num_scenes)))[bucket]
+    row: dict = {key: as_metric(point[key][0]) for key in METRIC_KEYS}
+    row["num_objects"] = int(point["num_objects"][0])
+    if weights is not None:
+        samples = forecasting_samples(stats, weights)[bucket]
+        row["ci"] = percentile_intervals({key: samples[key] for key in METRIC_KEYS}, row)
+    return row
+
+
+def bucket_metrics(predictions: list, targets: list, bucket: str = "dynamic") -> dict:
+    """`bucket_row` of per-scene predictions and targets (default metric settings)."""
+    return bucket_row(split_statistics(predictions, targets, MetricsConfig(), forecasting_only=True), bucket)
 
 
 def evaluate_baselines(predictions: list[list[dict]], targets: list[dict], scene_points: Sequence[np.ndarray],
-                       cfg: Any = None, velocity: VelocityConfig = VelocityConfig()) -> dict:
+                       cfg: Any = None, velocity: VelocityConfig = VelocityConfig(), bootstrap: int = 0,
+                       seed: int = 0) -> dict:
     """Score both baselines, and DeTra's blocks on dynamic objects only.
 
     Args:
@@ -161,36 +176,69 @@ def evaluate_baselines(predictions: list[list[dict]], targets: list[dict], scene
         targets: targets[s], the scenes' ground truth.
         scene_points: scene_points[s], the (P_s, 4) LiDAR points of scene s.
         cfg: the model `Config` (RoI, waypoint spacing) or None.
+        bootstrap, seed: R > 0 adds "ci" to every row, from R resamples of the scenes drawn with `seed` (the same
+            draws as `evaluate_blocks` with that seed, so intervals are paired with DeTra's).
     Returns:
         {"header_static": row, "cv_cascade": row  (rows with the metric keys of SPEC §8 but "block"),
          "dynamic_objects": {"blocks": [row of block i, ...], "header_static": row, "cv_cascade": row}
-             (rows: the forecasting keys and "num_objects", on objects that move > 1 m), "mean_speed_dynamic": ...}
+             (rows: the forecasting keys and "num_objects", on objects that move > 1 m),
+         "dynamic_by_heading": {"along" | "across": {"final": row, "cv_cascade": row}} (the same rows for the
+             moving cars heading along / across the ego's x axis, `heading_groups`)}.
     """
     mc = MetricsConfig.from_config(cfg)
     if len(scene_points) != len(targets):
         raise ValueError(f"evaluate_baselines: {len(scene_points)} point clouds for {len(targets)} scenes")
+    weights = resample_weights(len(targets), bootstrap, seed) if bootstrap > 0 else None
     header = predictions[0]
     future_steps = as_numpy(targets[0]["futures"]).shape[1] if targets else 0
     cascade = [cascade_prediction(p, pts, future_steps, mc.future_dt, velocity) for p, pts in zip(header, scene_points)]
-    metric_keys = [k for k in RESULT_KEYS if k != "block"]
-    out = {"header_static": {k: evaluate_split(header, targets, mc)[k] for k in metric_keys},
-           "cv_cascade": {k: evaluate_split(cascade, targets, mc)[k] for k in metric_keys}}
-    out["dynamic_objects"] = {"blocks": [{"block": i, **bucket_metrics(p, targets)} for i, p in enumerate(predictions)],
-                              "header_static": bucket_metrics(header, targets),
-                              "cv_cascade": bucket_metrics(cascade, targets)}
+    stats = {name: split_statistics(preds, targets, mc) for name, preds in (("header_static", header),
+                                                                             ("cv_cascade", cascade))}
+    out: dict = {name: with_intervals(point_metrics(st), st, weights) for name, st in stats.items()}
+    blocks = [split_statistics(p, targets, mc, forecasting_only=True) for p in predictions]
+    out["dynamic_objects"] = {"blocks": [{"block": i, **bucket_row(st, "dynamic", weights)}
+                                         for i, st in enumerate(blocks)],
+                              **{name: bucket_row(st, "dynamic", weights) for name, st in stats.items()}}
+    out["dynamic_by_heading"] = {
+        group: {"final": bucket_row(split_statistics(predictions[-1], tgts, mc, forecasting_only=True), "dynamic",
+                                    weights),
+                "cv_cascade": bucket_row(split_statistics(cascade, tgts, mc, forecasting_only=True), "dynamic",
+                                         weights)}
+        for group, tgts in heading_groups(targets).items()}
+    return out
+
+
+ACROSS_DEG = 45.0   # a car heads "across" the ego's axis when its heading is more than this from the ego's x axis
+
+
+def heading_groups(targets: list[dict], across_deg: float = ACROSS_DEG) -> dict[str, list[dict]]:
+    """The targets twice, with the dynamic flag kept only for cars along / across the ego's x axis.
+
+    A car's angle to the axis is its t = 0 heading folded into [0, 90] degrees (driving towards or away from the
+    ego counts alike); "across" means more than `across_deg`. Detection and the 80 % recall operating point are
+    those of all objects; only which objects count as "dynamic" changes, so `bucket_row(..., "dynamic")` of
+    either copy scores the moving cars of one group.
+    """
+    out: dict[str, list[dict]] = {"along": [], "across": []}
+    for t in targets:
+        theta = np.abs(wrap_angle(as_numpy(t["boxes"])[:, 4]))              # (M,) in [0, pi]
+        across = np.degrees(np.minimum(theta, np.pi - theta)) > across_deg   # (M,)
+        dynamic = as_numpy(t["dynamic"], bool)
+        out["along"].append({**t, "dynamic": dynamic & ~across})
+        out["across"].append({**t, "dynamic": dynamic & across})
     return out
 
 
 def format_baselines(results: dict) -> str:
     """Two small tables: the baselines beside DeTra's final block, then dynamic objects only."""
-    from minidetra.metrics.evaluate import format_table
+    from minidetra.metrics.evaluate import PERCENT_KEYS, format_cell, format_table
 
     base = results["baselines"]
     final = results["blocks"][-1]
     rows = [{**base["header_static"], "name": "header + stationary (= i=0)"},
             {**base["cv_cascade"], "name": "header + const. velocity"},
             {**{k: v for k, v in final.items() if k != "cum_time_ms"}, "name": f"DeTra i={final['block']}"}]
-    text = format_table({"blocks": rows})
+    text = format_table({"blocks": rows, "bootstrap": results.get("bootstrap")})   # with a "±" note if any "ci"
     dyn = base["dynamic_objects"]
     head = ("dynamic objects only", "n", "MR K=1", "MR K=6", "ADE K=1", "ADE K=6", "FDE K=1", "FDE K=6")
     lines = [head]
@@ -198,11 +246,21 @@ def format_baselines(results: dict) -> str:
                        ("header + const. velocity", dyn["cv_cascade"])]
                       + [(f"DeTra i={r['block']}", r) for r in dyn["blocks"]]):
         cells = [name, str(row["num_objects"])]
-        for key in ("mr@1", "mr@6", "ade@1", "ade@6", "fde@1", "fde@6"):
-            v = row[key]
-            cells.append("n/a" if v is None else (f"{100 * v:.1f}" if key.startswith("mr") else f"{v:.2f}"))
+        cells += [format_cell(row[key], key in PERCENT_KEYS, row.get("ci"), key)
+                  for key in ("mr@1", "mr@6", "ade@1", "ade@6", "fde@1", "fde@6")]
         lines.append(tuple(cells))
+    by_heading = base.get("dynamic_by_heading", {})
+    for group, rows_ in by_heading.items():
+        for name, row in (("header + const. velocity", rows_["cv_cascade"]), (f"DeTra i={final['block']}",
+                                                                             rows_["final"])):
+            cells = [f"{name}, {group} ego x", str(row["num_objects"])]
+            cells += [format_cell(row[key], key in PERCENT_KEYS, row.get("ci"), key)
+                      for key in ("mr@1", "mr@6", "ade@1", "ade@6", "fde@1", "fde@6")]
+            lines.append(tuple(cells))
     widths = [max(len(r[c]) for r in lines) for c in range(len(head))]
     table = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in lines]
     table.insert(1, "-" * len(table[0]))
+    if by_heading:
+        table.append(f"(along / across ego x: the car's heading within / more than {ACROSS_DEG:g} degrees of the "
+                     f"ego's x axis)")
     return text + "\n\n" + "\n".join(table)

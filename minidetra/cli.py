@@ -159,7 +159,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 def _add_bench(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="speed and memory benchmarks (not tests)",
                        description="Run minidetra's benchmarks; see `python -m minidetra.benchmarks --help`.")
-    p.add_argument("suites", nargs="*", metavar="SUITE", help="encoders, attention, model, metrics, data")
+    p.add_argument("suites", nargs=argparse.REMAINDER, metavar="SUITE ...",
+                   help="encoders, attention, model, train, metrics, data; options after a single suite go to it "
+                        "(e.g. `bench train --compare HEAD~1`)")
 
     def run_bench(args: argparse.Namespace) -> int:
         from minidetra.benchmarks.__main__ import main as bench_main

@@ -155,6 +155,9 @@ class TrainConfig:
     log_every: int = 10
     ckpt_every: int = 1000
     seed: int = 0
+    # scene augmentation (minidetra.data.augment); the paper describes none, so the `paper` preset has it off
+    augment_rotate: bool = False      # rotate every training scene about the ego by an angle ~ U[-pi, pi)
+    augment_reflect: bool = False     # mirror it (y -> -y) with probability 0.5 (left-hand traffic)
 
 
 @dataclass(frozen=True)
@@ -177,7 +180,9 @@ def tiny() -> Config:
       well under a second.
     * C = 48 LiDAR/header channels and K = 2 dynamic-conv kernels instead of 128 and 4, d = 64 instead of 128
       (keeps the shipped checkpoint under 10 MB); N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
-    * Fewer heads and graph layers; batch 4 and 1200 steps instead of batch 16 and 240k steps.
+    * Fewer heads and graph layers; batch 4 and 3000 steps instead of batch 16 and 240k steps.
+    * Training scenes are rotated about the ego at random (`TrainConfig.augment_rotate`); the paper uses no
+      augmentation that it describes.
     """
     lidar = LidarEncoderConfig(roi_half=25.6, voxel_size=0.4, channels=48, pointnet_hidden=32,
                                dynamic_kernels=2, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
@@ -185,11 +190,12 @@ def tiny() -> Config:
     model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=32, num_modes=6,
                         future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=48,
                         header_tower_layers=2, pre_nms_topk=256)
-    # 1200 steps of batch 4 take ~18 min on 2 CPU cores; the shipped checkpoint was trained on 512 generated scenes
-    # (data_tiny's 64 overfit: checkpoints/tiny/README.md). Every 2nd step is logged, so that a test can replay the
-    # first logged steps in a few seconds.
-    train = TrainConfig(steps=1200, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
-                        log_every=2, ckpt_every=300, seed=0)
+    # The shipped checkpoint trains on 2048 generated scenes, each batch randomly rotated about the ego (the toy
+    # world's traffic runs mostly along the ego's road; without rotation the detector only knows cars along x):
+    # checkpoints/tiny/README.md. Every 2nd step is logged, so that a test can replay the first logged steps in a
+    # few seconds.
+    train = TrainConfig(steps=3000, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
+                        log_every=2, ckpt_every=250, seed=0, augment_rotate=True)
     return Config(model=model, loss=LossConfig(), train=train)
 
 

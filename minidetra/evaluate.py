@@ -2,7 +2,7 @@
 "Metrics", Table 3; SPEC §4, §8).
 
     python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json OUT] [--batch-size B]
-                                 [--baselines] [--timing]
+                                 [--baselines] [--timing] [--bootstrap R] [--bootstrap-seed S] [--rotate DEG]
 
 The model runs over the split in eval mode without gradients. Every entry of its ``blocks`` list (i = 0, the
 initial poses, to i = B) becomes per-scene prediction dicts -- scores = sigmoid(logits), mode probabilities =
@@ -14,12 +14,16 @@ writes the JSON of SPEC §8: ``{"blocks": [{"block": 0, "ap@0.3": ..., ...}, ...
 Extensions of that JSON (keys added, none renamed): ``--timing`` adds ``"cum_time_ms"`` to every row (the forward
 time until that block's output, `minidetra.anytime`) and a ``"timing"`` entry (threads, scenes); ``--baselines``
 adds ``"baselines"``: the header with stationary futures, the constant-velocity cascade and the forecasting
-metrics on dynamic objects only (`minidetra.baselines`).
+metrics on dynamic objects only (`minidetra.baselines`); ``--bootstrap R`` (default 1000, 0: off) adds to every
+row, baselines included, ``"ci": {"ap@0.5": [lo, hi], ...}`` -- the 95 % interval of each metric from R resamples
+of the split's scenes (`minidetra.metrics.bootstrap`; null where undefined) -- and a top-level ``"bootstrap":
+{"resamples": R, "seed": S, "scenes": n}``; the table then shows "value ±half-width".
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -58,25 +62,47 @@ def predict_split(model: torch.nn.Module, dataset: SceneDataset, batch_size: int
     return merge_batches(per_batch), targets
 
 
+def scene_transform(cfg, world, rotate_deg: float = 0.0):
+    """The dataset transform of evaluation: the lane graph, after rotating the whole scene about the ego by
+    `rotate_deg` degrees when it is not 0 (`minidetra.data.augment.rotate_scene` -- a physically valid scene: the
+    sensor sits at the origin; targets and points are kept to the data's labelled RoI). A rotated split tests
+    that the model does not depend on the toy world's roads running along the ego's x axis."""
+    lane_graph = LaneGraphTransform(cfg.model.map)
+    if not rotate_deg:
+        return lane_graph
+    from minidetra.data.augment import rotate_scene
+
+    angle = math.radians(rotate_deg)
+    return lambda scene: lane_graph(rotate_scene(scene, angle, world.roi_half, world.sweep_dt))
+
+
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tiny", split: str = "val",
                         batch_size: int = 4, progress: bool = False, baselines: bool = False,
-                        timing: bool = False) -> dict:
+                        timing: bool = False, bootstrap: int = 0, bootstrap_seed: int = 0,
+                        rotate_deg: float = 0.0) -> dict:
     """Load a checkpoint, predict a split and compute every block's metrics (`evaluate_blocks`' dict).
 
     baselines: also score the baselines of `minidetra.baselines` (key "baselines").
     timing: also time every block exit (`minidetra.anytime.block_times`; rows gain "cum_time_ms").
+    rotate_deg: rotate every scene about the ego by this angle first (`scene_transform`; key "rotation_deg").
+    bootstrap: R > 0 adds 95 % intervals ("ci") to every row from R resamples of the scenes drawn with
+    `bootstrap_seed` (0 here, so the plain dict of SPEC §8 stays the default of the Python API; the CLI uses 1000).
     """
     model, cfg, _ = load_model(checkpoint)
-    dataset = SceneDataset(data_dir, split, transform=LaneGraphTransform(cfg.model.map))
+    dataset = SceneDataset(data_dir, split)
+    dataset.transform = scene_transform(cfg, dataset.world, rotate_deg)
     predictions, targets = predict_split(model, dataset, batch_size, progress)
-    results = evaluate_blocks(predictions, targets, cfg)
+    results = evaluate_blocks(predictions, targets, cfg, bootstrap=bootstrap, seed=bootstrap_seed)
+    if rotate_deg:
+        results["rotation_deg"] = rotate_deg
     scenes = [dataset[i] for i in range(len(dataset))] if (timing or baselines) else []
     if timing:
         from minidetra.anytime import add_block_times, block_times
         add_block_times(results, block_times(model, scenes))
     if baselines:
         from minidetra.baselines import evaluate_baselines
-        results["baselines"] = evaluate_baselines(predictions, targets, [s["points"] for s in scenes], cfg)
+        results["baselines"] = evaluate_baselines(predictions, targets, [s["points"] for s in scenes], cfg,
+                                                  bootstrap=bootstrap, seed=bootstrap_seed)
     return results
 
 
@@ -92,9 +118,12 @@ def run_evaluate(args: argparse.Namespace) -> int:
 def _run_evaluate(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise SystemExit("error: --batch-size must be >= 1")
+    if args.bootstrap < 0:
+        raise SystemExit("error: --bootstrap must be >= 0 (0 turns the intervals off)")
     start = time.perf_counter()
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, progress=True,
-                                  baselines=args.baselines, timing=args.timing)
+                                  baselines=args.baselines, timing=args.timing, bootstrap=args.bootstrap,
+                                  bootstrap_seed=args.bootstrap_seed, rotate_deg=args.rotate)
     print(format_table(results))
     if args.timing:
         t = results["timing"]
@@ -124,4 +153,10 @@ def add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
                    help="also score the header + stationary and header + constant-velocity baselines")
     p.add_argument("--timing", action="store_true",
                    help="also time the forward pass up to each block (anytime prediction)")
+    p.add_argument("--bootstrap", type=int, default=1000, metavar="R",
+                   help="95%% intervals of every metric from R resamples of the scenes (default 1000; 0: off)")
+    p.add_argument("--bootstrap-seed", type=int, default=0, metavar="S",
+                   help="random seed of the bootstrap resamples (default 0)")
+    p.add_argument("--rotate", type=float, default=0.0, metavar="DEG",
+                   help="rotate every scene about the ego by DEG degrees before predicting (default 0)")
     p.set_defaults(func=run_evaluate)

@@ -34,13 +34,14 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 from torch import nn
 
 from minidetra.checkpoint import CheckpointError, read_checkpoint, restore_training_state, save_checkpoint
 from minidetra.config import Config, TrainConfig, get_config, to_dict
+from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.losses import total_loss
 from minidetra.map.lane_graph import LaneGraphTransform
@@ -91,21 +92,33 @@ def batch_indices(step: int, num_scenes: int, batch_size: int, seed: int) -> lis
 
 
 class SceneCache:
-    """The training scenes with their lane graphs, loaded once and kept in memory (data_tiny is small)."""
+    """The training scenes, loaded once and kept in memory, and the batches made of them.
 
-    def __init__(self, dataset: SceneDataset, limit: int | None = None) -> None:
-        self.dataset = dataset
+    `batch(indices, step)` augments each scene (when `augment` is given) with the seed (train seed, step,
+    position in the batch) -- a pure function of the step, so a resumed run sees the same augmented batches --
+    then builds its lane graph (`lane_graph`, e.g. `LaneGraphTransform`) and collates. Without augmentation the
+    lane graphs are cached too.
+    """
+
+    def __init__(self, dataset: SceneDataset, lane_graph: Callable[[dict], dict], limit: int | None = None,
+                 augment: SceneAugment | None = None, seed: int = 0) -> None:
+        self.dataset, self.lane_graph, self.augment, self.seed = dataset, lane_graph, augment, seed
         self.size = len(dataset) if limit is None else min(limit, len(dataset))
         self._scenes: dict[int, dict] = {}
 
     def __len__(self) -> int:
         return self.size
 
-    def batch(self, indices: list[int]) -> dict[str, Any]:
-        for i in indices:
-            if i not in self._scenes:
-                self._scenes[i] = self.dataset[i]
-        return collate_scenes([self._scenes[i] for i in indices])
+    def scene(self, index: int, step: int, position: int) -> dict:
+        if index not in self._scenes:
+            raw = self.dataset[index]
+            self._scenes[index] = raw if self.augment is not None else self.lane_graph(raw)
+        if self.augment is None:
+            return self._scenes[index]
+        return self.lane_graph(self.augment(self._scenes[index], (self.seed, step, position)))
+
+    def batch(self, indices: list[int], step: int = 0) -> dict[str, Any]:
+        return collate_scenes([self.scene(i, step, k) for k, i in enumerate(indices)])
 
 
 def first_non_finite(terms: dict[str, torch.Tensor]) -> str | None:
@@ -169,7 +182,11 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
     log_path.write_text("".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
 
     # 2) data
-    scenes = SceneCache(SceneDataset(data_dir, "train", transform=LaneGraphTransform(cfg.model.map)), num_scenes)
+    dataset = SceneDataset(data_dir, "train")
+    augment = None
+    if tc.augment_rotate or tc.augment_reflect:
+        augment = SceneAugment.for_world(dataset.world, rotate=tc.augment_rotate, reflect=tc.augment_reflect)
+    scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), num_scenes, augment, tc.seed)
     if len(scenes) == 0:
         raise TrainingError(f"{data_dir}: the train split holds no scenes")
 
@@ -182,7 +199,7 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
     try:
         with log_path.open("a") as log:
             for step in range(start, end):
-                batch = scenes.batch(batch_indices(step, len(scenes), tc.batch_size, tc.seed))
+                batch = scenes.batch(batch_indices(step, len(scenes), tc.batch_size, tc.seed), step)
                 model.train()
                 outputs = model(batch)
                 loss, terms = total_loss(outputs, batch, cfg)

@@ -71,7 +71,7 @@ def test_reevaluation_reproduces_shipped_json():
     _close(_strip_timing(again), _strip_timing(shipped), 1e-4, "eval")
 
 
-def _training_scene(index: int, folder: Path, manifest: dict, transform) -> dict:
+def _training_scene(index: int, folder: Path, manifest: dict) -> dict:
     """Scene `index` of the documented training split, made again by the simulator (checked by its sha256)."""
     from minidetra.config import WorldConfig
     from minidetra.data.io import load_scene, save_scene, scene_seed
@@ -84,7 +84,7 @@ def _training_scene(index: int, folder: Path, manifest: dict, transform) -> dict
     assert save_scene(path, generate_scene(entry["seed"], WorldConfig())) == entry["sha256"]
     scene = load_scene(path)
     scene["scene_name"] = f"train/{path.stem}"
-    return transform(scene)
+    return scene
 
 
 def test_first_logged_training_steps_reproduce(tmp_path):
@@ -115,6 +115,8 @@ def test_first_logged_training_steps_reproduce(tmp_path):
 
 def _replay(cfg, manifest: dict, folder: Path, steps: int) -> dict[int, dict]:
     """The first `steps` steps of `minidetra.train.train`, written out: {step: logged values}."""
+    from minidetra.config import WorldConfig
+    from minidetra.data.augment import SceneAugment
     from minidetra.data.dataset import collate_scenes
     from minidetra.losses import total_loss
     from minidetra.map.lane_graph import LaneGraphTransform
@@ -127,15 +129,17 @@ def _replay(cfg, manifest: dict, folder: Path, steps: int) -> dict[int, dict]:
     model = DeTra(cfg.model)
     optimizer = build_optimizer(model, tc)
     scheduler = cosine_schedule(optimizer, tc.steps)
-    transform = LaneGraphTransform(cfg.model.map)
+    lane_graph = LaneGraphTransform(cfg.model.map)
+    augment = SceneAugment.for_world(WorldConfig(), rotate=tc.augment_rotate, reflect=tc.augment_reflect)
     cache: dict[int, dict] = {}
     replayed = {}
     for step in range(steps):
         indices = batch_indices(step, num_scenes, tc.batch_size, tc.seed)
         for i in indices:
             if i not in cache:
-                cache[i] = _training_scene(i, folder, manifest, transform)
-        batch = collate_scenes([cache[i] for i in indices])
+                cache[i] = _training_scene(i, folder, manifest)
+        # as `SceneCache.batch`: scene k of the batch of `step` is rotated with the seed (train seed, step, k)
+        batch = collate_scenes([lane_graph(augment(cache[i], (tc.seed, step, k))) for k, i in enumerate(indices)])
         model.train()
         loss, terms = total_loss(model(batch), batch, cfg)
         optimizer.zero_grad(set_to_none=True)
@@ -281,3 +285,19 @@ def test_block_times_are_cumulative_and_leave_no_hooks():
     assert [r["cum_time_ms"] for r in results["blocks"]] == times and results["timing"]["threads"] >= 1
     with pytest.raises(ValueError, match="no scenes"):
         block_times(model, [])
+
+
+def test_heading_groups_split_moving_cars_along_and_across_the_ego_axis():
+    from minidetra.baselines import heading_groups
+    deg = np.array([0.0, 30.0, 44.0, 46.0, 90.0, 135.0, 170.0, -100.0, -178.0])
+    boxes = np.zeros((len(deg), 5))
+    boxes[:, 4] = np.radians(deg)
+    dynamic = np.ones(len(deg), bool)
+    dynamic[0] = False                                                    # a parked car stays out of both groups
+    target = {"boxes": boxes, "dynamic": dynamic, "futures": np.zeros((len(deg), 10, 3)),
+              "future_valid": np.ones((len(deg), 10), bool)}
+    groups = heading_groups([target])
+    # folded angle to the x axis: 0, 30, 44, 46, 90, 45, 10, 80, 2 degrees
+    np.testing.assert_array_equal(groups["along"][0]["dynamic"], [0, 1, 1, 0, 0, 1, 1, 0, 1])
+    np.testing.assert_array_equal(groups["across"][0]["dynamic"], [0, 0, 0, 1, 1, 0, 0, 1, 0])
+    assert target["dynamic"].sum() == 8                                   # the input is untouched

@@ -37,7 +37,7 @@ def test_batch_indices_are_epochs_of_permutations():
 
 
 def test_overfits_two_scenes(tmp_path):
-    cfg = small_config(steps=40)
+    cfg = small_config(steps=40, augment_rotate=False)                    # two fixed scenes, learnt by heart
     records = train(cfg, tmp_path / "run", DATA, num_scenes=2, progress=False)
     total = [r["total"] for r in records]
     assert len(total) == 40
@@ -49,8 +49,41 @@ def test_overfits_two_scenes(tmp_path):
     assert (tmp_path / "run" / LAST_NAME).is_file() and read_checkpoint(tmp_path / "run" / LAST_NAME)["step"] == 40
 
 
+def test_augmented_batches_are_a_pure_function_of_seed_and_step():
+    from minidetra.data.augment import SceneAugment
+    from minidetra.data.dataset import SceneDataset
+    from minidetra.map.lane_graph import LaneGraphTransform
+    from minidetra.train import SceneCache
+
+    cfg = tiny()
+    assert cfg.train.augment_rotate and not cfg.train.augment_reflect
+    ds = SceneDataset(DATA, "train")
+
+    def cache(seed):
+        return SceneCache(ds, LaneGraphTransform(cfg.model.map), augment=SceneAugment.for_world(ds.world, reflect=False),
+                          seed=seed)
+
+    a, b = cache(0), cache(0)
+    first, again = a.batch([0, 1], step=7), b.batch([0, 1], step=7)
+    for key in ("points", "boxes", "futures", "lane_points"):
+        assert torch.equal(first[key], again[key])
+    other = a.batch([0, 1], step=8)
+    assert not torch.equal(first["boxes"], other["boxes"])                  # a new angle every step
+    assert not torch.equal(first["boxes"], cache(1).batch([0, 1], step=7)["boxes"])
+    plain = SceneCache(ds, LaneGraphTransform(cfg.model.map)).batch([0, 1])  # no augmentation: the scenes as stored
+    assert torch.equal(plain["boxes"][0, :len(ds[0]["boxes"])], torch.as_tensor(ds[0]["boxes"]))
+    # a rotation about the ego keeps each kept box's size and its distance from the ego
+    for s in range(2):
+        raw = plain["boxes"][s][plain["boxes_valid"][s]]                        # (N, 5)
+        rot = first["boxes"][s][first["boxes_valid"][s]]                        # (N' <= N, 5)
+        assert 0 < len(rot) <= len(raw)
+        key = lambda b: torch.stack([b[:, 2], b[:, 3], b[:, :2].norm(dim=-1)], 1)   # (l, w, range)
+        gap = (key(rot)[:, None] - key(raw)[None]).abs().amax(-1).amin(1)       # (N',) nearest raw box
+        assert float(gap.max()) < 1e-4
+
+
 def test_resume_equals_uninterrupted(tmp_path):
-    cfg = small_config(steps=6, ckpt_every=2)
+    cfg = small_config(steps=6, ckpt_every=2)                              # with tiny's rotation augmentation
     cfg = dc.replace(cfg, model=dc.replace(cfg.model, dropout=0.1))          # resume must also restore the RNG
     whole = train(cfg, tmp_path / "a", DATA, num_scenes=3, progress=False)
     part1 = train(cfg, tmp_path / "b", DATA, num_scenes=3, stop_after=3, progress=False)

@@ -46,14 +46,14 @@ def synthetic_prediction(rng: np.random.Generator, tgt: dict, n: int, f: int = 6
     return {"boxes": boxes, "scores": rng.random(n), "traj": traj, "mode_probs": rng.dirichlet(np.ones(f), n)}
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenes", type=int, default=40)
     parser.add_argument("--blocks", type=int, default=4)
     parser.add_argument("--queries", type=int, default=32)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--data", type=str, default=None)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     if args.data and (Path(args.data) / "manifest.json").is_file():

@@ -85,34 +85,12 @@ def paper_forward(data: Path, repeats: int = 1) -> dict:
 
 
 def training_throughput(data: Path, steps: int = 5) -> dict:
-    """Scenes per second of the tiny training step (batch of the preset's size)."""
-    from minidetra.train import SceneCache, batch_indices, build_optimizer, cosine_schedule
+    """Scenes per second of the tiny training step (batch of the preset's size); `minidetra.benchmarks.train`
+    breaks the same step down by stage."""
+    from minidetra.benchmarks.train import bench_train
 
-    cfg = get_config("tiny")
-    torch.manual_seed(0)
-    model = DeTra(cfg.model).train()
-    optimizer = build_optimizer(model, cfg.train)
-    scheduler = cosine_schedule(optimizer, cfg.train.steps)
-    scenes = SceneCache(SceneDataset(data, "train", transform=LaneGraphTransform(cfg.model.map)))
-    bs = cfg.train.batch_size
-
-    def step(s: int) -> None:
-        batch = scenes.batch(batch_indices(s, len(scenes), bs, cfg.train.seed))
-        loss, _ = total_loss(model(batch), batch, cfg)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-        optimizer.step()
-        scheduler.step()
-
-    for s in range(-(-len(scenes) // bs)):                  # load (and cache) every scene once, untimed
-        scenes.batch(batch_indices(s, len(scenes), bs, cfg.train.seed))
-    step(0)
-    start = time.perf_counter()
-    for s in range(1, steps + 1):
-        step(s)
-    elapsed = time.perf_counter() - start
-    return {"train_scenes_per_s": steps * bs / elapsed, "train_step_s": elapsed / steps}
+    result = bench_train(data, torch.get_num_threads(), steps)
+    return {"train_scenes_per_s": result["scenes_per_s"], "train_step_s": result["stages_s"]["step"]}
 
 
 def evaluation_time(data: Path, checkpoint: Path | None = None, split: str = "val") -> dict:

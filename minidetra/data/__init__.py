@@ -1,21 +1,26 @@
 """Scenes on disk and in batches: the format (`schema`), reading/writing/checking (`io`), the torch dataset and
-collate (`dataset`), a hand-made example scene (`handmade`) and data-card statistics (`stats`).
+collate (`dataset`), rotation/mirror augmentation (`augment`), a hand-made example scene (`handmade`) and
+data-card statistics (`stats`).
 
-`SceneDataset`, `collate_scenes` and `split_lanes` need torch; they are imported on first use (PEP 562
-`__getattr__` below) so that `python -m minidetra check-data` and the simulator start without loading torch.
+`SceneDataset`, `collate_scenes`, `split_lanes` and the augmentation (via `minidetra.geometry`) need torch; they
+are imported on first use (PEP 562 `__getattr__` below) so that `python -m minidetra check-data` and the
+simulator start without loading torch.
 """
 from minidetra.data.handmade import handmade_scene
 from minidetra.data.io import (DataError, SPLITS, check_data, load_scene, read_manifest, save_scene, scene_seed,
                                validate_scene, write_manifest)
 
-_TORCH_NAMES = ("SceneDataset", "collate_scenes", "split_lanes")
+_TORCH_NAMES = {"SceneDataset": "dataset", "collate_scenes": "dataset", "split_lanes": "dataset",
+                "SceneAugment": "augment", "augmented": "augment", "reflect_scene": "augment",
+                "rotate_scene": "augment"}
 
-__all__ = ["DataError", "SPLITS", "SceneDataset", "check_data", "collate_scenes", "handmade_scene", "load_scene",
-           "read_manifest", "save_scene", "scene_seed", "split_lanes", "validate_scene", "write_manifest"]
+__all__ = ["DataError", "SPLITS", "SceneAugment", "SceneDataset", "augmented", "check_data", "collate_scenes",
+           "handmade_scene", "load_scene", "read_manifest", "reflect_scene", "rotate_scene", "save_scene",
+           "scene_seed", "split_lanes", "validate_scene", "write_manifest"]
 
 
 def __getattr__(name: str):
     if name in _TORCH_NAMES:
-        from minidetra.data import dataset
-        return getattr(dataset, name)
+        import importlib
+        return getattr(importlib.import_module(f"minidetra.data.{_TORCH_NAMES[name]}"), name)
     raise AttributeError(f"module 'minidetra.data' has no attribute {name!r}")

@@ -45,12 +45,12 @@ def folder_megabytes(root: str | Path) -> float:
     return sum(p.stat().st_size for p in Path(root).rglob("*") if p.is_file()) / 1e6
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default="data_tiny")
     parser.add_argument("--scenes", type=int, default=100)
     parser.add_argument("--batch", type=int, default=8)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     load = bench_load_collate(args.data, args.batch)
     print(f"data folder {args.data}: {folder_megabytes(args.data):.1f} MB")
     print(f"load + collate {args.batch} scenes: {load['min']:.3f} s (min), {load['median']:.3f} s (median)")

@@ -86,35 +86,70 @@ def pr_curve(scores: np.ndarray, is_tp: np.ndarray, num_gt: int) -> PRCurve:
 
 
 def precision_envelope(precision: np.ndarray) -> np.ndarray:
-    """Precision made monotone from the right: env[i] = max(precision[i:])."""
-    return np.maximum.accumulate(precision[::-1])[::-1] if len(precision) else precision
+    """Precision made monotone from the right along the last axis: env[..., i] = max(precision[..., i:])."""
+    return np.maximum.accumulate(precision[..., ::-1], axis=-1)[..., ::-1] if precision.shape[-1] else precision
+
+
+def interpolated_ap(precision: np.ndarray, recall: np.ndarray) -> np.ndarray:
+    """101-point interpolated AP of one or many PR curves given as arrays (step 3 above).
+
+    Args:
+        precision, recall: (..., P) points of each curve, recall non-decreasing along the last axis.
+    Returns:
+        (...,) AP in [0, 1] (0 for curves without points).
+
+    Recall point r_k takes the envelope at the first point i with recall_i >= r_k, that is the point where
+    `reached` (how many recall points are covered) first exceeds k; recall points never reached take 0. So the
+    101 values p_k are the envelope of point i repeated (reached_i - reached_{i-1}) times, then zeros.
+    """
+    lead, p = precision.shape[:-1], precision.shape[-1]
+    num = len(RECALL_POINTS)
+    if p == 0:
+        return np.zeros(lead)
+    prec, rec = precision.reshape(-1, p), recall.reshape(-1, p)                  # (C, P) C curves
+    env = precision_envelope(prec)                                               # (C, P)
+    reached = np.searchsorted(RECALL_POINTS - _EPS, rec, side="right")          # (C, P) recall points covered
+    repeats = np.c_[np.diff(reached, axis=1, prepend=0), num - reached[:, -1]]   # (C, P + 1)
+    values = np.c_[env, np.zeros(len(env))]                                      # (C, P + 1)
+    p_k = np.repeat(values.ravel(), repeats.ravel()).reshape(-1, num)            # (C, 101)
+    return p_k.mean(axis=1).reshape(lead)
 
 
 def average_precision(curve: PRCurve) -> float | None:
     """101-point interpolated AP of a PR curve; None when there is no ground truth (AP undefined)."""
     if curve.num_gt == 0:
         return None
-    if len(curve.recall) == 0:
-        return 0.0
-    env = precision_envelope(curve.precision)
-    idx = np.searchsorted(curve.recall, RECALL_POINTS - _EPS, side="left")  # first point with recall >= r
-    p = np.where(idx < len(env), env[np.minimum(idx, len(env) - 1)], 0.0)  # (101,)
-    return float(p.mean())
+    return float(interpolated_ap(curve.precision, curve.recall))
+
+
+def first_reaching(recall: np.ndarray, target_recall: float) -> np.ndarray:
+    """Index of the first point whose recall reaches `target_recall`, -1 if none: (..., P) -> (...,) int."""
+    hit = recall >= target_recall - _EPS                                          # (..., P)
+    if hit.shape[-1] == 0:
+        return np.full(hit.shape[:-1], -1)
+    return np.where(hit.any(axis=-1), np.argmax(hit, axis=-1), -1)
+
+
+def max_f1_index(precision: np.ndarray, recall: np.ndarray) -> np.ndarray:
+    """Index of the point of highest F1 = 2PR / (P + R) (the first on ties), -1 without points: (..., P) -> (...,)."""
+    if precision.shape[-1] == 0:
+        return np.full(precision.shape[:-1], -1)
+    p, r = precision, recall
+    f1 = np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)          # (..., P)
+    return np.argmax(f1, axis=-1)
 
 
 def operating_threshold(curve: PRCurve, target_recall: float) -> float | None:
     """The highest score at which recall first reaches `target_recall`; None if it never does."""
-    hit = np.nonzero(curve.recall >= target_recall - _EPS)[0]
-    return float(curve.thresholds[hit[0]]) if len(hit) else None
+    i = int(first_reaching(curve.recall, target_recall))
+    return float(curve.thresholds[i]) if i >= 0 else None
 
 
 def max_f1_threshold(curve: PRCurve) -> float | None:
     """The score that maximises F1 = 2PR / (P + R) (the highest such score on ties); None without detections."""
     if len(curve.thresholds) == 0 or curve.num_gt == 0:
         return None
-    p, r = curve.precision, curve.recall
-    f1 = np.where(p + r > 0, 2 * p * r / np.maximum(p + r, 1e-12), 0.0)
-    return float(curve.thresholds[int(np.argmax(f1))])
+    return float(curve.thresholds[int(max_f1_index(curve.precision, curve.recall))])
 
 
 def split_matches(preds: list[dict], tgts: list[dict], ious: list[np.ndarray], iou_threshold: float

@@ -31,6 +31,7 @@ from minidetra.metrics.detection import (detection_curve, operating_threshold, s
 from minidetra.metrics.inputs import load_split, split_ious
 
 METRIC_KEYS = ("mr@1", "mr@6", "ade@1", "ade@6", "fde@1", "fde@6", "bfde@6")
+BUCKETS = ("static", "dynamic")        # the two buckets, in the order of `bucket_means`
 
 
 def displacement_errors(traj: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -90,10 +91,44 @@ def per_object_errors(traj: np.ndarray, mode_probs: np.ndarray, gt: np.ndarray, 
     ### END SOLUTION
 
 
-def macro_average(values: np.ndarray, dynamic: np.ndarray) -> float | None:
+def bucket_means(values: np.ndarray, dynamic: np.ndarray, weights: np.ndarray | None = None
+                 ) -> tuple[float | None, float | None]:
+    """(static mean, dynamic mean) of per-object values, None for an empty bucket.
+
+    weights: optional (n,) object multiplicities (a scene drawn twice by the bootstrap counts twice); a bucket
+    whose weights sum to 0 is empty.
+    """
+    means = []
+    for d in (False, True):
+        sel = dynamic == d
+        if weights is None:
+            means.append(float(values[sel].mean()) if sel.any() else None)
+        else:
+            w = weights[sel]
+            total = w.sum()
+            means.append(float((w * values[sel]).sum() / total) if total > 0 else None)
+    return means[0], means[1]
+
+
+def mean_of_buckets(means: tuple[float | None, float | None]) -> float | None:
+    """The macro average of `bucket_means`' output: the mean of the non-empty buckets' means, None if both empty."""
+    present = [m for m in means if m is not None]
+    return float(np.mean(present)) if present else None
+
+
+def macro_average(values: np.ndarray, dynamic: np.ndarray, weights: np.ndarray | None = None) -> float | None:
     """Mean of the static bucket and mean of the dynamic bucket, averaged; empty buckets are left out."""
-    means = [values[dynamic == d].mean() for d in (False, True) if (dynamic == d).any()]
-    return float(np.mean(means)) if means else None
+    return mean_of_buckets(bucket_means(values, dynamic, weights))
+
+
+def matched_objects(pred: dict, tgt: dict, match: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The detections of one scene that matched a ground truth with a valid future step (step 2, any score).
+
+    Returns (detection index (n,), ground-truth index (n,)), detections in increasing index.
+    """
+    det = np.nonzero(match >= 0)[0]
+    det = det[tgt["future_valid"].any(axis=1)[match[det]]]
+    return det, match[det]
 
 
 def forecasting_metrics(predictions: list, targets: list, iou_threshold: float = 0.5, target_recall: float = 0.8,
@@ -121,11 +156,10 @@ def forecasting_metrics(predictions: list, targets: list, iou_threshold: float =
         return out
     traj, probs, gt, valid, dyn = [], [], [], [], []
     for p, t, match in zip(preds, tgts, split_matches(preds, tgts, ious, iou_threshold)):
-        has_future = t["future_valid"].any(axis=1)                           # (M,)
-        keep = (p["scores"] >= threshold) & (match >= 0)                    # true positives above threshold
-        keep[keep] = has_future[match[keep]]                                 # ... whose GT has a valid future
-        g = match[keep]                                                      # (n,) their ground truths
-        traj.append(p["traj"][keep, ..., :2]); probs.append(p["mode_probs"][keep])
+        det, g = matched_objects(p, t, match)
+        keep = p["scores"][det] >= threshold                                 # true positives above threshold
+        det, g = det[keep], g[keep]
+        traj.append(p["traj"][det, ..., :2]); probs.append(p["mode_probs"][det])
         gt.append(t["futures"][g]); valid.append(t["future_valid"][g]); dyn.append(t["dynamic"][g])
     dyn = np.concatenate(dyn)
     out["num_objects"] = {"static": int((~dyn).sum()), "dynamic": int(dyn.sum())}
@@ -135,6 +169,6 @@ def forecasting_metrics(predictions: list, targets: list, iou_threshold: float =
                                np.concatenate(valid), k=6, miss_threshold=miss_threshold)
     out.update({key: macro_average(errors[key], dyn) for key in METRIC_KEYS})
     # the two buckets on their own (the macro average above is their mean): {"static": {...}, "dynamic": {...}}
-    out["by_bucket"] = {name: {key: (float(errors[key][dyn == d].mean()) if (dyn == d).any() else None)
-                               for key in METRIC_KEYS} for name, d in (("static", False), ("dynamic", True))}
+    means = {key: bucket_means(errors[key], dyn) for key in METRIC_KEYS}
+    out["by_bucket"] = {name: {key: means[key][d] for key in METRIC_KEYS} for d, name in enumerate(BUCKETS)}
     return out

@@ -140,6 +140,33 @@ def occupancy_counts(prob: np.ndarray, gt: np.ndarray, thresholds: np.ndarray) -
     return hits, false
 
 
+def scene_occupancy_counts(pred: dict, tgt: dict, roi_half: float, cell: float, thresholds: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray, int]:
+    """One scene's contribution to OccAP (converted dicts): (TP (K,), FP (K,), occupied ground-truth cells)."""
+    gt = gt_occupancy(tgt, roi_half, cell)                                         # (Tf, L, W)
+    prob = pred_occupancy(pred, roi_half, cell, tf=gt.shape[0])                    # (Tf, L, W)
+    hits, false = occupancy_counts(prob, gt, thresholds)
+    return hits, false, int(gt.sum())
+
+
+def occupancy_ap_from_counts(tp: np.ndarray, fp: np.ndarray, num_occupied: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Precision, recall and OccAP (step 3) from cell counts pooled over a split, for one or many splits.
+
+    Args:
+        tp, fp: (..., K) true / false positive cells per threshold (increasing thresholds).
+        num_occupied: (...,) occupied ground-truth cells.
+    Returns:
+        precision (..., K), recall (..., K), OccAP (...,) (NaN where no cell is occupied).
+    """
+    num_occupied = np.asarray(num_occupied)
+    precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
+    recall = tp / np.maximum(num_occupied, 1)[..., None]
+    rec_desc, prec_desc = recall[..., ::-1], precision[..., ::-1]                  # highest threshold first
+    ap = np.sum(np.diff(rec_desc, axis=-1, prepend=0.0) * prec_desc, axis=-1)
+    return precision, recall, np.where(num_occupied > 0, ap, np.nan)
+
+
 def occupancy_ap(predictions: list, targets: list, roi_half: float = 25.6, cell: float = 0.4,
                  num_thresholds: int = 100) -> dict:
     """OccAP over a split.
@@ -156,14 +183,8 @@ def occupancy_ap(predictions: list, targets: list, roi_half: float = 25.6, cell:
     fp = np.zeros(num_thresholds, np.int64)
     num_occupied = 0
     for p, t in zip(preds, tgts):
-        gt = gt_occupancy(t, roi_half, cell)                                       # (Tf, L, W)
-        prob = pred_occupancy(p, roi_half, cell, tf=gt.shape[0])                   # (Tf, L, W)
-        hits, false = occupancy_counts(prob, gt, thresholds)
-        tp, fp, num_occupied = tp + hits, fp + false, num_occupied + int(gt.sum())
-    precision = np.where(tp + fp > 0, tp / np.maximum(tp + fp, 1), 1.0)
-    recall = tp / max(num_occupied, 1)
-    if num_occupied == 0:
-        return {"occ_ap": None, "thresholds": thresholds, "precision": precision, "recall": recall}
-    rec_desc, prec_desc = recall[::-1], precision[::-1]                            # highest threshold first
-    ap = float(np.sum(np.diff(np.r_[0.0, rec_desc]) * prec_desc))
-    return {"occ_ap": ap, "thresholds": thresholds, "precision": precision, "recall": recall}
+        hits, false, occupied = scene_occupancy_counts(p, t, roi_half, cell, thresholds)
+        tp, fp, num_occupied = tp + hits, fp + false, num_occupied + occupied
+    precision, recall, ap = occupancy_ap_from_counts(tp, fp, num_occupied)
+    return {"occ_ap": None if num_occupied == 0 else float(ap), "thresholds": thresholds, "precision": precision,
+            "recall": recall}

@@ -96,27 +96,47 @@ def soft_true_positives(scores: np.ndarray, gt_id: np.ndarray, hit: np.ndarray) 
     return is_tp, keep
 
 
+def scene_trajectories(pred: dict, tgt: dict, match: np.ndarray, speed: np.ndarray, horizon_index: int,
+                       horizon_s: float, dynamic: bool) -> dict:
+    """One scene's trajectories in one (horizon, bucket) evaluation, before the detection threshold (steps 2, 3, 5).
+
+    Args:
+        pred, tgt: converted dicts; match: (N,) ground truth of each detection (-1: none); speed: (M,) m/s.
+    Returns:
+        {"det_score", "score", "gt", "hit": (D * F,) each -- the detection's confidence, c_n * pi_nf, the scene's
+         ground-truth index (-1: none) and the hit flag of every mode of the D detections not matched to an
+         ignored object, detection-major; "num_gt": ground truths this evaluation counts}.
+    """
+    counted = (tgt["dynamic"] == dynamic) & tgt["future_valid"][:, horizon_index]  # (M,) GT in this evaluation
+    kept = np.ones(len(match), bool)
+    if len(counted):
+        kept &= (match < 0) | counted[np.maximum(match, 0)]                       # drop matches to ignored GT
+    g = match[kept]                                                                # (D,) GT index, -1 = none
+    f = pred["mode_probs"].shape[1]
+    h = np.zeros((len(g), f), bool)                                                # (D, F) hits
+    on = g >= 0
+    if on.any():
+        lat, lon = miss_thresholds(speed[g[on]], horizon_s)
+        h[on] = trajectory_hits(pred["traj"][kept][on, :, horizon_index, :2], tgt["futures"][g[on], horizon_index],
+                                lat, lon)
+    return {"det_score": np.repeat(pred["scores"][kept], f),
+            "score": (pred["scores"][kept, None] * pred["mode_probs"][kept]).ravel(),     # (D * F,)
+            "gt": np.repeat(g, f), "hit": h.ravel(), "num_gt": int(counted.sum())}
+
+
 def trajectory_curve(preds: list[dict], tgts: list[dict], matches: list[np.ndarray], det_threshold: float | None,
                      horizon_index: int, horizon_s: float, dynamic: bool, speeds: list[np.ndarray]) -> PRCurve:
     """Pooled soft-AP PR curve of one (IoU, horizon, bucket) combination of converted scenes."""
     scores, gt_id, hit, num_gt, offset = [], [], [], 0, 0
     for p, t, match, speed in zip(preds, tgts, matches, speeds):
-        counted = (t["dynamic"] == dynamic) & t["future_valid"][:, horizon_index]  # (M,) GT in this evaluation
-        num_gt += int(counted.sum())
-        kept = p["scores"] >= det_threshold if det_threshold is not None else np.zeros(len(match), bool)
-        if len(counted):
-            kept &= (match < 0) | counted[np.maximum(match, 0)]                   # drop matches to ignored GT
-        g = match[kept]                                                            # (D,) GT index, -1 = none
-        h = np.zeros((len(g), p["mode_probs"].shape[1]), bool)                     # (D, F) hits
-        on = g >= 0
-        if on.any():
-            lat, lon = miss_thresholds(speed[g[on]], horizon_s)
-            h[on] = trajectory_hits(p["traj"][kept][on, :, horizon_index, :2], t["futures"][g[on], horizon_index],
-                                    lat, lon)
-        scores.append((p["scores"][kept, None] * p["mode_probs"][kept]).ravel())  # (D * F,)
-        gt_id.append(np.repeat(np.where(g >= 0, g + offset, -1), p["mode_probs"].shape[1]))
-        hit.append(h.ravel())
-        offset += len(counted)
+        tr = scene_trajectories(p, t, match, speed, horizon_index, horizon_s, dynamic)
+        num_gt += tr["num_gt"]
+        kept = tr["det_score"] >= det_threshold if det_threshold is not None else np.zeros(len(tr["gt"]), bool)
+        g = tr["gt"][kept]
+        scores.append(tr["score"][kept])
+        gt_id.append(np.where(g >= 0, g + offset, -1))                             # split-wide ground-truth ids
+        hit.append(tr["hit"][kept])
+        offset += len(t["boxes"])
     scores, gt_id, hit = (np.concatenate(x) if x else np.zeros(0) for x in (scores, gt_id, hit))
     is_tp, keep = soft_true_positives(scores, gt_id.astype(np.int64), hit.astype(bool))
     return pr_curve(scores[keep], is_tp[keep], num_gt)

@@ -1,0 +1,239 @@
+"""Where the time of one `tiny` training step goes (issue 10: "a faster training step").
+
+    python -m minidetra bench train [--data DIR] [--threads 2] [--steps 5] [--compare REV]
+
+Prints, for the real training step of `minidetra.train` (a batch of the preset's size, augmented as in
+training, forward, loss, backward, gradient clipping, AdamW, schedule):
+
+* **scenes/s** and seconds per step (median over ``--steps`` steps after one warm-up step);
+* **time per stage**: data (augmentation, lane graphs, collate), LiDAR encoder, map encoder, header + NMS (the
+  header's convolutions, NMS, top-N and the initial volumes), every layer of every refinement block (L, M, T, F,
+  O) and its pose update, loss (matching included), backward, optimiser. A forward stage is the time from its
+  module's start to the next stage's start (forward pre-hooks), so the stages add up to the whole forward pass;
+* **GFLOP per step** counted by `torch.utils.flop_counter.FlopCounterMode` over forward + backward (it counts
+  matrix products, convolutions and attention -- the arithmetic that matters -- not element-wise ops), and the
+  achieved **GFLOP/s** as a share of this machine's own fp32 matrix-product rate, measured here at the same
+  thread count on a 2048 x 2048 product;
+* with ``--compare REV``: the same step (fixed batches, no augmentation, only APIs every revision has) timed
+  for git revision REV, checked out in a temporary worktree, and for the working tree, alternately (A B A B) in
+  fresh processes, and the ratio of their scenes/s. This machine's absolute speed drifts between runs; a ratio
+  measured side by side does not.
+
+This is a benchmark, not a test: nothing here asserts. Speed figures belong here, never in timed unit tests.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from minidetra.config import get_config
+
+# The step that --compare times in both trees: only names every revision of minidetra has had since the first.
+_COMPARE_STEP = r"""
+import json, sys, time, torch
+from minidetra.config import get_config
+from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.losses import total_loss
+from minidetra.map.lane_graph import LaneGraphTransform
+from minidetra.model.detra import DeTra
+from minidetra.train import build_optimizer
+data, steps, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+torch.set_num_threads(threads)
+cfg = get_config("tiny"); torch.manual_seed(0)
+model = DeTra(cfg.model).train(); opt = build_optimizer(model, cfg.train)
+ds = SceneDataset(data, "train", transform=LaneGraphTransform(cfg.model.map))
+bs = cfg.train.batch_size
+batches = [collate_scenes([ds[(bs * k + i) % len(ds)] for i in range(bs)]) for k in range(steps + 1)]
+def step(batch):
+    loss, _ = total_loss(model(batch), batch, cfg)
+    opt.zero_grad(set_to_none=True); loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip); opt.step()
+step(batches[0])
+times = []
+for batch in batches[1:]:
+    t = time.perf_counter(); step(batch); times.append(time.perf_counter() - t)
+print(json.dumps({"step_s": sorted(times)[len(times) // 2], "batch_size": bs}))
+"""
+
+
+def matmul_rate(threads: int, n: int = 2048, repeats: int = 3) -> float:
+    """This machine's fp32 matrix-product rate (GFLOP/s) at `threads` threads: best of `repeats` n x n products."""
+    torch.set_num_threads(threads)
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = min(_timed(lambda: a @ b) for _ in range(repeats))
+    return 2 * n ** 3 / best / 1e9
+
+
+def _timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def _stage_modules(model: torch.nn.Module) -> list[tuple[str, torch.nn.Module]]:
+    """The modules that start each forward stage, in the order `DeTra.forward` runs them."""
+    stages = [("lidar encoder", model.lidar_encoder)]
+    if model.map_encoder is not None:
+        stages.append(("map encoder", model.map_encoder))
+    stages.append(("header + NMS", model.header))
+    for i, block in enumerate(model.blocks, start=1):
+        stages += [(f"block {i} {letter}", layer) for letter, layer in zip(block.order, block.layers)]
+        stages.append((f"block {i} pose update", block.pose_update))
+    return stages
+
+
+class StageClock:
+    """Forward pre-hooks that stamp the start of every stage; `durations()` turns one forward into seconds."""
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.stamps: list[tuple[str, float]] = []
+        self.handles = []
+        for name, module in _stage_modules(model):
+            self.handles.append(module.register_forward_pre_hook(
+                lambda _m, _a, name=name: self.stamps.append((name, time.perf_counter()))))
+        self.handles.append(model.register_forward_hook(
+            lambda _m, _a, _o: self.stamps.append(("end", time.perf_counter()))))
+
+    def durations(self) -> dict[str, float]:
+        """Seconds per stage of the last forward pass (a stage ends where the next one starts)."""
+        out = {name: nxt - t for (name, t), (_, nxt) in zip(self.stamps, self.stamps[1:])}
+        self.stamps.clear()
+        return out
+
+    def remove(self) -> None:
+        for handle in self.handles:
+            handle.remove()
+
+
+def bench_train(data: Path, threads: int = 2, steps: int = 5) -> dict:
+    """Time `steps` training steps stage by stage (after one warm-up step) and count their FLOPs."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from minidetra.data.augment import SceneAugment
+    from minidetra.data.dataset import SceneDataset
+    from minidetra.losses import total_loss
+    from minidetra.map.lane_graph import LaneGraphTransform
+    from minidetra.model.detra import DeTra
+    from minidetra.train import SceneCache, batch_indices, build_optimizer, cosine_schedule
+
+    torch.set_num_threads(threads)
+    cfg = get_config("tiny")
+    tc = cfg.train
+    torch.manual_seed(tc.seed)
+    model = DeTra(cfg.model).train()
+    optimizer = build_optimizer(model, tc)
+    scheduler = cosine_schedule(optimizer, tc.steps)
+    dataset = SceneDataset(data, "train")
+    augment = SceneAugment.for_world(dataset.world, rotate=tc.augment_rotate, reflect=tc.augment_reflect)
+    scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), augment=augment, seed=tc.seed)
+    for s in range(steps + 1):                                 # load every scene once, untimed
+        for i in batch_indices(s, len(scenes), tc.batch_size, tc.seed):
+            scenes.scene(i, s, 0)
+    clock = StageClock(model)
+    per_step: list[dict[str, float]] = []
+    for s in range(steps + 1):
+        t0 = time.perf_counter()
+        batch = scenes.batch(batch_indices(s, len(scenes), tc.batch_size, tc.seed), s)
+        t1 = time.perf_counter()
+        outputs = model(batch)
+        t2 = time.perf_counter()
+        loss, _ = total_loss(outputs, batch, cfg)
+        t3 = time.perf_counter()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        t4 = time.perf_counter()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        optimizer.step()
+        scheduler.step()
+        t5 = time.perf_counter()
+        row = {"data": t1 - t0, **clock.durations(), "loss": t3 - t2, "backward": t4 - t3, "optimiser": t5 - t4,
+               "step": t5 - t0, "forward": t2 - t1}
+        if s > 0:                                              # step 0 is the warm-up
+            per_step.append(row)
+    clock.remove()
+    stages = {k: statistics.median(r[k] for r in per_step) for k in per_step[0]}
+    batch = scenes.batch(batch_indices(0, len(scenes), tc.batch_size, tc.seed), 0)
+    with FlopCounterMode(display=False) as counter:
+        loss, _ = total_loss(model(batch), batch, cfg)
+        loss.backward()
+    gflop = counter.get_total_flops() / 1e9
+    rate = matmul_rate(threads)
+    return {"threads": threads, "batch_size": tc.batch_size, "steps": steps, "stages_s": stages,
+            "scenes_per_s": tc.batch_size / stages["step"], "gflop_per_step": gflop,
+            "gflop_per_s": gflop / stages["step"], "matmul_gflop_per_s": rate}
+
+
+def compare(rev: str, data: Path, threads: int = 2, steps: int = 5, rounds: int = 2) -> dict:
+    """scenes/s of git revision `rev` and of the working tree, measured alternately in fresh processes."""
+    root = Path(__file__).resolve().parents[2]
+    with tempfile.TemporaryDirectory(prefix="minidetra-bench-") as tmp:
+        old = Path(tmp) / "tree"
+        subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(old), rev], check=True,
+                       capture_output=True)
+        try:
+            times: dict[str, list[float]] = {rev: [], "working tree": []}
+            for _ in range(rounds):
+                for name, tree in ((rev, old), ("working tree", root)):
+                    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads)}
+                    done = subprocess.run([sys.executable, "-c", _COMPARE_STEP, str(Path(data).resolve()),
+                                           str(steps), str(threads)], cwd=tree, env=env, check=True,
+                                          capture_output=True, text=True)
+                    times[name].append(json.loads(done.stdout.strip().splitlines()[-1])["step_s"])
+        finally:
+            subprocess.run(["git", "-C", str(root), "worktree", "remove", "--force", str(old)], check=False,
+                           capture_output=True)
+    bs = get_config("tiny").train.batch_size
+    best = {name: min(t) for name, t in times.items()}
+    return {"rev": rev, "step_s": times, "scenes_per_s": {name: bs / t for name, t in best.items()},
+            "speedup": best[rev] / best["working tree"]}
+
+
+def print_report(result: dict) -> None:
+    stages = result["stages_s"]
+    print(f"tiny training step, batch {result['batch_size']}, {result['threads']} thread(s), median of "
+          f"{result['steps']} steps: {stages['step']:.3f} s/step = {result['scenes_per_s']:.2f} scenes/s")
+    forward = stages["forward"]
+    for name, value in stages.items():
+        if name in ("step", "forward"):
+            continue
+        share = f"{100 * value / forward:5.1f} % of forward" if name not in (
+            "data", "loss", "backward", "optimiser") else ""
+        print(f"  {name:24s} {1000 * value:8.1f} ms  {share}")
+    print(f"  {'forward (sum)':24s} {1000 * forward:8.1f} ms")
+    print(f"GFLOP per step (forward + backward, FlopCounterMode): {result['gflop_per_step']:.1f}; "
+          f"{result['gflop_per_s']:.1f} GFLOP/s = {100 * result['gflop_per_s'] / result['matmul_gflop_per_s']:.0f} % "
+          f"of this machine's fp32 matmul rate ({result['matmul_gflop_per_s']:.0f} GFLOP/s at "
+          f"{result['threads']} threads)")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    p = argparse.ArgumentParser(prog="python -m minidetra bench train", description=__doc__.splitlines()[0])
+    p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder with a train split")
+    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
+    p.add_argument("--steps", type=int, default=5, help="timed steps after one warm-up step (default 5)")
+    p.add_argument("--compare", metavar="REV", default=None,
+                   help="also time git revision REV side by side with the working tree and print the ratio")
+    args = p.parse_args(argv)
+    result = bench_train(args.data, args.threads, args.steps)
+    print_report(result)
+    if args.compare is not None:
+        cmp = compare(args.compare, args.data, args.threads, args.steps)
+        print(f"side by side ({args.threads} threads, best of 2 alternating runs of {args.steps} steps): "
+              + ", ".join(f"{name} {v:.2f} scenes/s" for name, v in cmp["scenes_per_s"].items())
+              + f"; speed-up {cmp['speedup']:.2f}x")
+        result["compare"] = cmp
+    return result
+
+
+if __name__ == "__main__":
+    main()
