@@ -9,7 +9,9 @@ backward -> gradient clipping -> AdamW step -> cosine learning-rate decay. What 
 * ``log.jsonl`` -- one JSON object per logged step: ``step`` (steps done), ``lr``, ``grad_norm``, ``elapsed_s``
   and every loss term of `total_loss` ("init/cls", "block1/det_giou", ..., "total").
 * ``ckpt_XXXXXX.pt`` every ``ckpt_every`` steps and ``last.pt`` (the latest, also written at the end and on
-  Ctrl-C) -- see `minidetra.checkpoint`.
+  Ctrl-C / SIGTERM, which stop training between two steps: the command then exits 130 with "interrupted at step
+  k; ... resume with --resume") -- see `minidetra.checkpoint`.
+* ``.lock`` while a training runs (its process id): a second `train` into the same folder is refused.
 * ``config.json`` -- the full config of the run.
 
 Reproducibility: the seed fixes the initial weights (torch's generator is seeded before the model is built),
@@ -28,10 +30,14 @@ decay is applied to weight matrices and conv kernels only, not to biases, norms 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
+import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -43,6 +49,7 @@ from minidetra.checkpoint import CheckpointError, read_checkpoint, restore_train
 from minidetra.config import Config, TrainConfig, get_config, to_dict
 from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.data.io import DataError
 from minidetra.losses import total_loss
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.model.detra import DeTra
@@ -149,24 +156,106 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
         num_scenes: use only the first scenes of the split (overfitting checks).
         progress: show the tqdm bar.
     Raises:
-        TrainingError on a non-finite loss or gradient, or a run folder that does not fit the request.
+        TrainingError on a non-finite loss or gradient, or a run folder that does not fit the request (another
+        training holds it, it holds a run and resume is off, or it has nothing to resume);
+        TrainingInterrupted after SIGINT / SIGTERM, once the step under way is finished and saved.
     """
-    from tqdm import tqdm
-
     out = Path(out_dir)
-    tc = cfg.train
+    out.mkdir(parents=True, exist_ok=True)
+    with _run_lock(out), _stop_requests() as stop:
+        scenes = _training_scenes(cfg, data_dir, num_scenes)       # first: a bad --data leaves nothing behind
+        run = _open_run(cfg, out, resume)
+        return _train_loop(cfg, out, run, scenes, stop_after, progress, stop)
+
+
+class TrainingInterrupted(TrainingError):
+    """SIGINT or SIGTERM stopped training between two steps; the steps done are saved in last.pt."""
+
+
+LOCK_NAME = ".lock"
+
+
+@contextlib.contextmanager
+def _run_lock(out: Path):
+    """Hold RUN_DIR/.lock (the process id) while training, so that a second `train` into the same folder is
+    refused instead of interleaving its log and checkpoints with ours. A lock whose process is gone (a crash,
+    a killed run) is taken over."""
+    lock = out / LOCK_NAME
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            owner = lock.read_text().strip()
+            if owner.isdigit() and int(owner) != os.getpid() and _process_alive(int(owner)):
+                raise TrainingError(f"{out}: another training (process {owner}) is using this run folder; "
+                                    f"wait for it or choose another --out") from None
+            lock.unlink(missing_ok=True)                     # stale: its process is gone
+    else:
+        raise TrainingError(f"{lock}: cannot take the run folder's lock")
+    with os.fdopen(fd, "w") as f:
+        f.write(str(os.getpid()))
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:                                  # alive, but another user's
+        return True
+    return True
+
+
+@contextlib.contextmanager
+def _stop_requests():
+    """SIGINT (Ctrl-C) and SIGTERM set a flag that the loop reads between steps, so an interruption never lands
+    in the middle of a step (where dropout RNG, BatchNorm statistics and weights would belong to different
+    steps). A second Ctrl-C stops at once. Outside the main thread (no signal handlers there) nothing changes."""
+    stop: dict[str, int | None] = {"signal": None}
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def request(signum, _frame):
+        if stop["signal"] is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        stop["signal"] = signum
+
+    previous = {sig: signal.signal(sig, request) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+@dataclasses.dataclass
+class _Run:
+    """What `_open_run` sets up: the seeded (or restored) model, optimiser and schedule, and the step to start."""
+    model: nn.Module
+    optimizer: torch.optim.Optimizer
+    scheduler: Any
+    start: int
+
+
+def _open_run(cfg: Config, out: Path, resume: bool) -> _Run:
+    """Check the run folder against the request, build the model (seeded: the same seed gives the same initial
+    weights) and restore it on resume; trim the log to the resumed step (a crash may have logged steps after the
+    checkpoint)."""
     last = out / LAST_NAME
     if resume and not last.is_file():
         raise TrainingError(f"{last}: nothing to resume (no last.pt in the run folder)")
     if not resume and last.exists():
         raise TrainingError(f"{out}: already holds a run ({LAST_NAME}); pass --resume or choose a new --out")
-    out.mkdir(parents=True, exist_ok=True)
-
-    # 1) model, optimiser, schedule -- seeded, so the same seed gives the same initial weights
-    torch.manual_seed(tc.seed)
+    torch.manual_seed(cfg.train.seed)
     model = DeTra(cfg.model)
-    optimizer = build_optimizer(model, tc)
-    scheduler = cosine_schedule(optimizer, tc.steps)
+    optimizer = build_optimizer(model, cfg.train)
+    scheduler = cosine_schedule(optimizer, cfg.train.steps)
     start = 0
     if resume:
         data = read_checkpoint(last)
@@ -176,12 +265,15 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
         start = restore_training_state(last, data, model, optimizer, scheduler)
     else:
         (out / CONFIG_NAME).write_text(json.dumps(to_dict(cfg), indent=2))
-    # keep only the log lines up to the resumed step (a crash may have logged steps after the checkpoint)
     log_path = out / LOG_NAME
     old = [json.loads(line) for line in log_path.read_text().splitlines()] if resume and log_path.exists() else []
     log_path.write_text("".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
+    return _Run(model, optimizer, scheduler, start)
 
-    # 2) data
+
+def _training_scenes(cfg: Config, data_dir: str | Path, num_scenes: int | None) -> SceneCache:
+    """The train split as a `SceneCache`, with the config's augmentation."""
+    tc = cfg.train
     dataset = SceneDataset(data_dir, "train")
     augment = None
     if tc.augment_rotate or tc.augment_reflect:
@@ -189,52 +281,68 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
     scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), num_scenes, augment, tc.seed)
     if len(scenes) == 0:
         raise TrainingError(f"{data_dir}: the train split holds no scenes")
+    return scenes
 
-    end = tc.steps if stop_after is None else min(tc.steps, start + stop_after)
+
+def _train_step(cfg: Config, run: _Run, batch: dict, step: int, last: Path) -> tuple[float, float, dict]:
+    """One optimisation step; returns (learning rate used, gradient norm, loss terms). Stops on non-finite values
+    before the weights change."""
+    run.model.train()
+    loss, terms = total_loss(run.model(batch), batch, cfg)
+    bad = first_non_finite(terms)
+    if bad is not None:
+        raise TrainingError(f"step {step + 1}: loss term '{bad}' is {float(terms[bad])}; stopping "
+                            f"(last checkpoint: {last if last.exists() else 'none'})")
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = float(nn.utils.clip_grad_norm_(run.model.parameters(), cfg.train.grad_clip))
+    if not math.isfinite(grad_norm):
+        raise TrainingError(f"step {step + 1}: gradient norm is {grad_norm} (loss {float(terms['total']):.4g}); "
+                            f"stopping (last checkpoint: {last if last.exists() else 'none'})")
+    lr = run.optimizer.param_groups[0]["lr"]
+    run.optimizer.step()
+    run.scheduler.step()
+    return lr, grad_norm, terms
+
+
+def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_after: int | None, progress: bool,
+                stop: dict) -> list[dict]:
+    """Steps run.start .. end: log every `log_every`, checkpoint every `ckpt_every` and at the end; a stop request
+    (`_stop_requests`) is honoured between steps: save, then raise `TrainingInterrupted`."""
+    from tqdm import tqdm
+
+    tc = cfg.train
+    last = out / LAST_NAME
+    end = tc.steps if stop_after is None else min(tc.steps, run.start + stop_after)
     records: list[dict] = []
     running = None
     t0 = time.perf_counter()
-    bar = tqdm(total=tc.steps, initial=start, desc="train", unit="step", disable=not progress, dynamic_ncols=True)
-    done = start   # steps whose update is applied
-    try:
-        with log_path.open("a") as log:
-            for step in range(start, end):
-                batch = scenes.batch(batch_indices(step, len(scenes), tc.batch_size, tc.seed), step)
-                model.train()
-                outputs = model(batch)
-                loss, terms = total_loss(outputs, batch, cfg)
-                bad = first_non_finite(terms)
-                if bad is not None:
-                    raise TrainingError(f"step {step + 1}: loss term '{bad}' is {float(terms[bad])}; stopping "
-                                        f"(last checkpoint: {last if last.exists() else 'none'})")
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                grad_norm = float(nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip))
-                if not math.isfinite(grad_norm):
-                    raise TrainingError(f"step {step + 1}: gradient norm is {grad_norm} (loss "
-                                        f"{float(terms['total']):.4g}); stopping (last checkpoint: "
-                                        f"{last if last.exists() else 'none'})")
-                lr = optimizer.param_groups[0]["lr"]
-                optimizer.step()
-                scheduler.step()
-                done = step + 1
-                running = float(terms["total"]) if running is None else 0.9 * running + 0.1 * float(terms["total"])
-                bar.update()
-                bar.set_postfix(loss=f"{running:.3f}")
-                if done % tc.log_every == 0 or done == end:
-                    rec = _log_record(done, lr, grad_norm, time.perf_counter() - t0, terms)
-                    records.append(rec)
-                    log.write(json.dumps(rec) + "\n")
-                    log.flush()
-                if done % tc.ckpt_every == 0:
-                    save_checkpoint(out / f"ckpt_{done:06d}.pt", model, cfg, done, optimizer, scheduler)
-                    save_checkpoint(last, model, cfg, done, optimizer, scheduler)
-    except KeyboardInterrupt:
-        print(f"interrupted after step {done}; saving {last}")   # fall through and save the steps done
-    finally:
-        bar.close()
-    if done > start and done % tc.ckpt_every != 0:
-        save_checkpoint(last, model, cfg, done, optimizer, scheduler)
+    done = run.start   # steps whose update is applied
+    save = lambda path: save_checkpoint(path, run.model, cfg, done, run.optimizer, run.scheduler)   # noqa: E731
+    with tqdm(total=tc.steps, initial=run.start, desc="train", unit="step", disable=not progress,
+              dynamic_ncols=True) as bar, (out / LOG_NAME).open("a") as log:
+        for step in range(run.start, end):
+            if stop["signal"] is not None:
+                break
+            batch = scenes.batch(batch_indices(step, len(scenes), tc.batch_size, tc.seed), step)
+            lr, grad_norm, terms = _train_step(cfg, run, batch, step, last)
+            done = step + 1
+            running = float(terms["total"]) if running is None else 0.9 * running + 0.1 * float(terms["total"])
+            bar.update()
+            bar.set_postfix(loss=f"{running:.3f}")
+            if done % tc.log_every == 0 or done == end or stop["signal"] is not None:
+                rec = _log_record(done, lr, grad_norm, time.perf_counter() - t0, terms)
+                records.append(rec)
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+            if done % tc.ckpt_every == 0:
+                save(out / f"ckpt_{done:06d}.pt")
+                save(last)
+    if done > run.start and done % tc.ckpt_every != 0:
+        save(last)
+    if stop["signal"] is not None and done < end:
+        raise TrainingInterrupted(f"interrupted at step {done} of {tc.steps} ({signal.Signals(stop['signal']).name}); "
+                                  f"{last} holds it: resume with --resume")
     return records
 
 
@@ -253,10 +361,14 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """`python -m minidetra train`: exit 0 when done, 1 with a one-line `error: ...` on stderr otherwise."""
+    """`python -m minidetra train`: exit 0 when done, 130 after Ctrl-C / SIGTERM (the steps done are saved), 1 with
+    a one-line `error: ...` on stderr otherwise."""
     try:
         return _run_train(args)
-    except (TrainingError, CheckpointError) as err:
+    except TrainingInterrupted as err:
+        print(str(err), file=sys.stderr)
+        return 130                                               # the shell's code for "stopped by a signal"
+    except (TrainingError, CheckpointError, DataError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
 

@@ -94,6 +94,20 @@ def test_zero_residual_keeps_poses_and_a_detection_shift_carries_the_trajectory(
     assert (out["scale"] >= MIN_SCALE).all()
 
 
+def test_forecasting_gradients_do_not_move_the_detection():
+    """The waypoints follow the new detection pose in value, but a loss on them alone leaves the detection MLP
+    without gradient (each loss trains its own output), while a loss on the box reaches it."""
+    cfg = small_cfg()
+    inp = random_inputs(cfg, seed=4)
+    update = PoseUpdate(cfg)
+    _, _, out = update(inp["Q"], inp["poses"], inp["det"])
+    weight = update.det_mlp[-1].weight
+    g_traj, = torch.autograd.grad(out["traj"][..., :2].square().sum(), weight, retain_graph=True)
+    assert torch.count_nonzero(g_traj) == 0
+    g_box, = torch.autograd.grad(out["boxes"][..., :2].square().sum(), weight)
+    assert torch.count_nonzero(g_box[:2]) > 0
+
+
 def test_pose_update_is_equivariant_to_rigid_motions():
     cfg = small_cfg()
     inp = random_inputs(cfg, seed=2)

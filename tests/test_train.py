@@ -141,3 +141,76 @@ def test_train_and_evaluate_commands(tmp_path, capsys, monkeypatch):
         assert all(row[k] is None or 0.0 <= row[k] <= 1.0 for k in ("ap@0.3", "ap@0.5", "ap@0.7"))
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt")]) == 1
     assert "missing.pt: no such checkpoint file" in capsys.readouterr().err
+
+
+def test_training_repeats_bit_for_bit_at_two_threads(tmp_path):
+    """Same seed, same losses and weights at 2 threads on the tiny preset's real sizes (a multi-threaded indexed
+    add in the gradient of the LiDAR fusion's level embedding used to make the float sums differ)."""
+    cfg = tiny()
+    cfg = dc.replace(cfg, train=dc.replace(cfg.train, steps=3, batch_size=2, log_every=1, ckpt_every=1000))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        runs = [train(cfg, tmp_path / name, DATA, num_scenes=4, progress=False) for name in ("a", "b")]
+    finally:
+        torch.set_num_threads(threads)
+    strip = [[{k: v for k, v in r.items() if k != "elapsed_s"} for r in run] for run in runs]
+    assert strip[0] == strip[1]
+    a, b = (read_checkpoint(tmp_path / name / LAST_NAME)["model"] for name in ("a", "b"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_sigint_mid_step_stops_between_steps_and_resume_is_exact(tmp_path, monkeypatch):
+    """Ctrl-C in the middle of step 4: the step finishes, last.pt holds exactly 4 steps, train raises
+    TrainingInterrupted, and --resume then reproduces the uninterrupted run's losses and weights."""
+    import os
+    import signal
+
+    import minidetra.train as train_module
+    from minidetra.train import TrainingInterrupted
+
+    cfg = small_config(steps=6, ckpt_every=1000)
+    cfg = dc.replace(cfg, model=dc.replace(cfg.model, dropout=0.1))
+    whole = train(cfg, tmp_path / "a", DATA, num_scenes=3, progress=False)
+    calls = {"n": 0}
+    real_loss = train_module.total_loss
+
+    def loss_with_ctrl_c(outputs, batch, c):
+        calls["n"] += 1
+        if calls["n"] == 4:                                   # the signal lands inside step 4
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_loss(outputs, batch, c)
+
+    monkeypatch.setattr(train_module, "total_loss", loss_with_ctrl_c)
+    with pytest.raises(TrainingInterrupted, match="interrupted at step 4 of 6.*--resume"):
+        train(cfg, tmp_path / "b", DATA, num_scenes=3, progress=False)
+    monkeypatch.setattr(train_module, "total_loss", real_loss)
+    assert read_checkpoint(tmp_path / "b" / LAST_NAME)["step"] == 4
+    assert not (tmp_path / "b" / ".lock").exists()
+    rest = train(cfg, tmp_path / "b", DATA, num_scenes=3, resume=True, progress=False)
+    log = [json.loads(line) for line in (tmp_path / "b" / LOG_NAME).read_text().splitlines()]
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]   # noqa: E731
+    assert drop(log) == drop(whole) and [r["step"] for r in rest] == [5, 6]
+    a = read_checkpoint(tmp_path / "a" / LAST_NAME)["model"]
+    b = read_checkpoint(tmp_path / "b" / LAST_NAME)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_second_training_into_a_busy_run_folder_is_refused(tmp_path):
+    import subprocess
+    import sys
+
+    cfg = small_config(steps=2)
+    run = tmp_path / "run"
+    run.mkdir()
+    holder = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (run / ".lock").write_text(str(holder.pid))          # a live training holds the folder
+        with pytest.raises(TrainingError, match=f"another training \\(process {holder.pid}\\)"):
+            train(cfg, run, DATA, num_scenes=2, progress=False)
+        assert not (run / "config.json").exists() and not (run / LOG_NAME).exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    train(cfg, run, DATA, num_scenes=2, progress=False)      # its process is gone: the stale lock is taken over
+    assert read_checkpoint(run / LAST_NAME)["step"] == 2 and not (run / ".lock").exists()

@@ -1,6 +1,6 @@
 """Where the time of one `tiny` training step goes (issue 10: "a faster training step").
 
-    python -m minidetra bench train [--data DIR] [--threads 2] [--steps 5] [--compare REV]
+    python -m minidetra bench train [--data DIR] [--threads 2] [--steps 5] [--checkpoint CKPT] [--compare REV]
 
 Prints, for the real training step of `minidetra.train` (a batch of the preset's size, augmented as in
 training, forward, loss, backward, gradient clipping, AdamW, schedule):
@@ -18,6 +18,9 @@ training, forward, loss, backward, gradient clipping, AdamW, schedule):
   for git revision REV, checked out in a temporary worktree, and for the working tree, alternately (A B A B) in
   fresh processes, and the ratio of their scenes/s. This machine's absolute speed drifts between runs; a ratio
   measured side by side does not.
+
+``--checkpoint`` starts from trained weights: a trained header keeps many overlapping boxes near each car, so NMS
+and matching cost more than with the untrained weights of the default.
 
 This is a benchmark, not a test: nothing here asserts. Speed figures belong here, never in timed unit tests.
 """
@@ -115,8 +118,9 @@ class StageClock:
             handle.remove()
 
 
-def bench_train(data: Path, threads: int = 2, steps: int = 5) -> dict:
-    """Time `steps` training steps stage by stage (after one warm-up step) and count their FLOPs."""
+def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path | None = None) -> dict:
+    """Time `steps` training steps stage by stage (after one warm-up step) and count their FLOPs; the weights are
+    the seeded initial ones, or a tiny `checkpoint`'s."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from minidetra.data.augment import SceneAugment
@@ -131,6 +135,9 @@ def bench_train(data: Path, threads: int = 2, steps: int = 5) -> dict:
     tc = cfg.train
     torch.manual_seed(tc.seed)
     model = DeTra(cfg.model).train()
+    if checkpoint is not None:
+        from minidetra.checkpoint import load_model
+        model.load_state_dict(load_model(checkpoint)[0].state_dict())
     optimizer = build_optimizer(model, tc)
     scheduler = cosine_schedule(optimizer, tc.steps)
     dataset = SceneDataset(data, "train")
@@ -221,10 +228,11 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder with a train split")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
     p.add_argument("--steps", type=int, default=5, help="timed steps after one warm-up step (default 5)")
+    p.add_argument("--checkpoint", type=Path, default=None, help="start from these tiny weights (default: untrained)")
     p.add_argument("--compare", metavar="REV", default=None,
                    help="also time git revision REV side by side with the working tree and print the ratio")
     args = p.parse_args(argv)
-    result = bench_train(args.data, args.threads, args.steps)
+    result = bench_train(args.data, args.threads, args.steps, args.checkpoint)
     print_report(result)
     if args.compare is not None:
         cmp = compare(args.compare, args.data, args.threads, args.steps)

@@ -23,6 +23,7 @@ Deformable DETR's fixed sines; a learned embedding per level; an FFN of width `f
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from minidetra.config import LidarEncoderConfig
@@ -59,8 +60,14 @@ class MultiScaleFusion(nn.Module):
         self.dropout = nn.Dropout(dropout)
 
     def queries(self, tokens: torch.Tensor, ref: torch.Tensor, level_of_token: torch.Tensor) -> torch.Tensor:
-        """q = x + pos(c / R) + level embedding: (B, S, C), (S, 2), (S,) -> (B, S, C)."""
-        return tokens + (self.pos_embed(ref) + self.level_embed[level_of_token])[None]
+        """q = x + pos(c / R) + level embedding: (B, S, C), (S, 2), (S,) -> (B, S, C).
+
+        The level embedding is read as one_hot(level) @ level_embed rather than level_embed[level]: the same
+        values, but the gradient is then a matrix product instead of a multi-threaded indexed add, whose float
+        sums come out in a different order from run to run (training would not repeat at 2 threads).
+        """
+        one_hot = F.one_hot(level_of_token, self.level_embed.shape[0]).to(tokens.dtype)         # (S, levels)
+        return tokens + (self.pos_embed(ref) + one_hot @ self.level_embed)[None]
 
     def forward(self, maps: list[torch.Tensor], ref: torch.Tensor) -> list[torch.Tensor]:
         """maps: [(B, C, H_l, W_l)]; ref: (S, 2) all centroids / R, in [-1, 1] grid coordinates."""

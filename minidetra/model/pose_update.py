@@ -15,7 +15,11 @@ Choices (the paper leaves them open):
   the confidence a logit. The (dx, dy) residual is predicted in the object's frame (rotated by theta^(i)).
 * mu are residuals in the object's t = 0 frame: the previous waypoints, expressed in the *previous* t = 0 frame,
   move by the MLP output and are mapped back with the *new* t = 0 pose. A correction of the detection thus
-  carries the whole trajectory along, and the update is rotation-equivariant. The MLP output is scaled by
+  carries the whole trajectory along, and the update is rotation-equivariant. The new pose enters mu as a
+  constant (detached): without that, the forecasting loss -- ten waypoints, each a Laplace NLL -- pulls the
+  detection's (x, y, theta) residual harder than the detection loss does (measured on a half-trained tiny
+  model: 1-10x the gradient on the position rows of the detection MLP), and the blocks' boxes get *worse* than
+  the header's. Each loss now trains its own output: L_det the detection, L_for the waypoints. The MLP output is scaled by
   SPEED_SCALE * t (metres), so a unit output means ~10 m/s, whatever the horizon of the step.
 * sigma = softplus(.) + MIN_SCALE, along the ego x and y axes (the frame in which the loss compares).
 * Headings: central differences of the waypoints (path starting at the new t = 0 position), a backward
@@ -131,7 +135,8 @@ class PoseUpdate(nn.Module):
         """Shapes in the class docstring. Step 3 decodes the waypoints (module docstring, "Choices"): express the
         previous waypoints in the previous t = 0 frame of their mode, rel_old = R(-theta0_old) (p_t - xy0_old);
         move them by the MLP output, rel_new = rel_old + raw[..., :2] * SPEED_SCALE * t with t = dt * (1 .. Tf)
-        seconds; map them back with the *new* detection pose: mu = xy + R(theta) rel_new (B, N, F, Tf, 2).
+        seconds; map them back with the *new* detection pose, detached (no forecasting gradient into the box):
+        mu = xy + R(theta) rel_new (B, N, F, Tf, 2).
         `rotate(v, angle)` turns vectors counter-clockwise by angle (broadcasting).
         """
         B, N, F_q, T_q, d = Q.shape
@@ -161,7 +166,8 @@ class PoseUpdate(nn.Module):
                          -theta0_old[:, :, :, None])                                # (B, N, F, Tf, 2)
         t = self.dt * torch.arange(1, self.Tf + 1, device=Q.device, dtype=Q.dtype)  # (Tf,) seconds
         rel_new = rel_old + raw[..., :2] * (SPEED_SCALE * t)[:, None]               # (B, N, F, Tf, 2)
-        mu = xy[:, :, None, None] + rotate(rel_new, theta[:, :, None, None])        # (B, N, F, Tf, 2)
+        xy_a, theta_a = xy.detach(), theta.detach()                                 # anchor: no gradient back
+        mu = xy_a[:, :, None, None] + rotate(rel_new, theta_a[:, :, None, None])    # (B, N, F, Tf, 2)
         ### END SOLUTION
         scale = F.softplus(raw[..., 2:]) + MIN_SCALE                                # (B, N, F, Tf, 2)
         xy0 = xy[:, :, None].expand(B, N, self.F, 2)                                # (B, N, F, 2)
