@@ -67,8 +67,46 @@ def test_reevaluation_reproduces_shipped_json():
     from minidetra.evaluate import evaluate_checkpoint
     shipped = json.loads((SHIPPED / "eval_val.json").read_text())
     assert "cum_time_ms" in shipped["blocks"][0] and "baselines" in shipped
-    again = evaluate_checkpoint(SHIPPED / "model.pt", DATA, "val", baselines=True)
+    assert shipped["bootstrap"]["resamples"] == 1000 and "ci" in shipped["final"]    # the CLI's default
+    again = evaluate_checkpoint(SHIPPED / "model.pt", DATA, "val", baselines=True, bootstrap=1000)
     _close(_strip_timing(again), _strip_timing(shipped), 1e-4, "eval")
+
+
+def test_evaluation_split_is_the_documented_one_and_its_results_are_whole(tmp_path):
+    """The evaluation split is not bundled: regenerate a few of its scenes from the shipped manifest (same seed,
+    same bytes), and check the shipped evaluations of it: every block, the baselines, intervals around every
+    value, and the rotated copies of the split."""
+    from minidetra.config import WorldConfig
+    from minidetra.data.io import save_scene, scene_seed
+    from minidetra.sim import generate_scene
+
+    manifest = json.loads((SHIPPED / "eval_manifest.json").read_text())
+    split = manifest["splits"]["test"]
+    assert split["num_scenes"] == 256 == len(split["files"])
+    for index in (0, 128, 255):
+        entry = split["files"][index]
+        assert entry["seed"] == scene_seed(split["base_seed"], "test", index)
+        assert save_scene(tmp_path / entry["name"], generate_scene(entry["seed"], WorldConfig())) == entry["sha256"]
+    shipped = json.loads((SHIPPED / "eval_test256.json").read_text())
+    cfg = get_config("tiny")
+    assert len(shipped["blocks"]) == cfg.model.num_blocks + 1 and shipped["final"] == shipped["blocks"][-1]
+    assert shipped["bootstrap"] == {"resamples": 1000, "seed": 0, "scenes": 256}
+    for row in shipped["blocks"] + [shipped["baselines"]["cv_cascade"]]:
+        for key, interval in row["ci"].items():
+            if interval is not None:
+                assert interval[0] - 1e-12 <= row[key] <= interval[1] + 1e-12, key
+    for deg in (30, 45, 90, 180):
+        rotated = json.loads((SHIPPED / f"eval_test256_rot{deg}.json").read_text())
+        assert rotated["rotation_deg"] == deg and rotated["bootstrap"]["scenes"] == 256
+
+
+def test_readme_tables_are_the_shipped_json():
+    """checkpoints/tiny/README.md's tables are generated from the JSON beside it (`minidetra.report`)."""
+    from minidetra.report import MARKER, main
+    text = (SHIPPED / "README.md").read_text()
+    assert len(MARKER.findall(text)) >= 5
+    assert main([str(SHIPPED / "README.md"), "--check"]) == 0
+    assert main([str(ROOT / "README.md"), "--check"]) == 0                     # the targets table of the README
 
 
 def _training_scene(index: int, folder: Path, manifest: dict) -> dict:
@@ -301,3 +339,29 @@ def test_heading_groups_split_moving_cars_along_and_across_the_ego_axis():
     np.testing.assert_array_equal(groups["along"][0]["dynamic"], [0, 1, 1, 0, 0, 1, 1, 0, 1])
     np.testing.assert_array_equal(groups["across"][0]["dynamic"], [0, 0, 0, 1, 1, 0, 0, 1, 0])
     assert target["dynamic"].sum() == 8                                   # the input is untouched
+
+
+def test_target_checks_and_report_cells_on_hand_made_results():
+    from minidetra.report import cell, rotations_table, target_checks
+
+    def row(block, ap5, ap7, ade6, **extra):
+        return {"block": block, "ap@0.5": ap5, "ap@0.7": ap7, "ade@6": ade6, "mr@6": 0.1, "ade@1": 1.0,
+                "fde@1": 2.0, "mr@1": 0.3, **extra}
+    blocks = [row(0, 0.96, 0.70, 8.0), row(1, 0.96, 0.74, 1.2), row(2, 0.97, 0.73, 0.9)]
+    fc = {"ade@1": 1.5, "fde@1": 1.0, "mr@1": 0.5}
+    results = {"blocks": blocks, "final": blocks[-1],
+               "baselines": {"cv_cascade": fc, "dynamic_objects": {"blocks": blocks, "cv_cascade": fc},
+                             "dynamic_by_heading": {"along": {"final": {"ade@6": 1.0}},
+                                                    "across": {"final": {"ade@6": 1.6}}}}}
+    turned = {"rotation_deg": 90, "final": row(2, 0.90, 0.6, 0.95)}
+    got = {name: ok for name, _, ok in target_checks(results, [turned])}
+    assert got["AP@0.5 >= 95 % (final block)"] and got["AP@0.7 final >= block 0 + 3 points"]
+    assert got["AP@0.7 never below the block before"] is False                  # 0.74 -> 0.73
+    assert got["minADE@6 better at each block than the one before"] and got["minADE@6 <= 1.0 m"]
+    assert got["ADE@1 below the constant-velocity cascade (all objects)"]
+    assert got["FDE@1 below the constant-velocity cascade (all objects)"] is False    # 2.0 vs 1.0
+    assert got["moving cars across ego x: minADE@6 <= 1.5 x those along it"] is False  # 1.6 > 1.5
+    assert got["rotated 90°: AP@0.5 within 3 points"] is False and got["rotated 90°: minADE@6 within 10 %"]
+    assert cell({"ap@0.5": 0.9512, "ci": {"ap@0.5": [0.94, 0.96]}}, "ap@0.5") == "95.1 [94.0, 96.0]"
+    assert cell({"ade@6": None}, "ade@6") == "n/a"
+    assert "(-7.0)" in rotations_table([results, turned])                      # AP@0.5 97 -> 90: -7 points
