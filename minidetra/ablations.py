@@ -1,7 +1,7 @@
 """Component ablations of DeTra at toy scale (paper §4 "Ablation studies", Table 4).
 
     python -m minidetra ablate --out DIR [--steps N] [--jobs 2] [--variants full no_refine ...] [--data DIR]
-                               [--val-data DIR]
+                               [--val-data DIR] [--split val] [--seeds 0 1 2]
 
 Every variant is the `tiny` preset with one switch of `ModelConfig` changed (the table below), trained with the
 *same* budget (steps, batch, learning rate) and the *same* seed by `minidetra.train.train`, then evaluated on the
@@ -64,13 +64,15 @@ TABLE_KEYS = ("ap@0.3", "ap@0.5", "ap@0.7", "occ_ap", "traj_ap", "mr@1", "mr@6",
               "fde@6", "bfde@6")
 
 
-def variant_config(name: str, steps: int, base: Config | None = None) -> Config:
-    """The `tiny` preset (or `base`) with variant `name`'s model switch and a budget of `steps` steps."""
+def variant_config(name: str, steps: int, base: Config | None = None, seed: int | None = None) -> Config:
+    """The `tiny` preset (or `base`) with variant `name`'s model switch, a budget of `steps` steps and (if given)
+    another training seed."""
     if name not in VARIANTS:
         raise ValueError(f"unknown ablation variant {name!r}; choose from {sorted(VARIANTS)}")
     cfg = get_config("tiny") if base is None else base
     changes = VARIANTS[name][0]
-    train = dataclasses.replace(cfg.train, steps=steps, log_every=10, ckpt_every=steps)
+    train = dataclasses.replace(cfg.train, steps=steps, log_every=10, ckpt_every=steps,
+                                seed=cfg.train.seed if seed is None else seed)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **changes), train=train)
 
 
@@ -114,30 +116,42 @@ def evaluate_variant(checkpoint: str | Path, data: str | Path = "data_tiny", spl
             "val_loss": {k: v / len(dataset) for k, v in sums.items()}}
 
 
-def run_variant(job: tuple[str, int, str, str, str, int, bool]) -> dict:
-    """Train and evaluate one variant (top level, so a worker process can run it); returns its result row."""
+def run_variant(job: tuple) -> dict:
+    """Train and evaluate one variant with one seed (top level, so a worker process can run it); returns its row.
+
+    job = (name, steps, out, data, val_data, threads, keep_weights, seed, split). The run lives in
+    out/<name>/seed<seed>/. Its ``eval.json`` is reused only when its ``job`` record -- everything that decides
+    the result: variant, seed, steps, data, evaluation split and the full config -- equals this job's; otherwise
+    (another --steps, --data, ...) the variant is trained again.
+    """
     from minidetra.model.detra import DeTra, count_parameters
     from minidetra.train import train
 
-    name, steps, out, data, val_data, threads, keep_weights = job
+    name, steps, out, data, val_data, threads, keep_weights, seed, split = job
     torch.set_num_threads(threads)
-    run = Path(out) / name
+    cfg = variant_config(name, steps, seed=seed)
+    key = {"name": name, "seed": seed, "steps": steps, "data": str(data), "val_data": str(val_data),
+           "split": split, "config": to_dict(cfg)}
+    run = Path(out) / name / f"seed{seed}"
     done = run / "eval.json"
     if done.is_file():
-        return json.loads(done.read_text())
-    if run.exists():                                     # a half-finished run: start it again from scratch
+        row = json.loads(done.read_text())
+        if row.get("job") == key:
+            return row
+    if run.exists():                                     # half-finished or made for another job: start again
         for f in run.iterdir():
-            f.unlink()
-    cfg = variant_config(name, steps)
+            if f.is_file():
+                f.unlink()
+    run.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     records = train(cfg, run, data, progress=False)
     train_s = time.perf_counter() - start
-    results = evaluate_variant(run / "last.pt", val_data)
-    row = {"name": name, "paper_row": VARIANTS[name][1], "description": VARIANTS[name][2],
+    results = evaluate_variant(run / "last.pt", val_data, split)
+    row = {"name": name, "seed": seed, "paper_row": VARIANTS[name][1], "description": VARIANTS[name][2],
            "changes": VARIANTS[name][0], "params": count_parameters(DeTra(cfg.model))["total"],
            "steps": steps, "train_s": round(train_s, 1), "threads": threads,
            "final_loss": records[-1]["total"] if records else None,
-           **results}
+           **results, "job": key}
     if not keep_weights:
         for f in run.glob("*.pt"):
             f.unlink()
@@ -147,15 +161,16 @@ def run_variant(job: tuple[str, int, str, str, str, int, bool]) -> dict:
 
 def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequence[str] = DEFAULT_VARIANTS,
                   jobs: int = 2, data: str | Path = "data_tiny", keep_weights: bool = False,
-                  val_data: str | Path = "data_tiny") -> dict:
-    """Train `variants` on data/train and evaluate them on val_data/val (in `jobs` processes of one thread each);
-    write results.json and results.md in `out`."""
+                  val_data: str | Path = "data_tiny", seeds: Sequence[int] = (0,), split: str = "val") -> dict:
+    """Train `variants` (each with every seed of `seeds`) on data/train and evaluate them on val_data/split (in
+    `jobs` processes of one thread each); write results.json (a row per variant and seed) and results.md."""
     for name in variants:
         variant_config(name, steps)                      # fail early on an unknown name
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     threads = 1 if jobs > 1 else 2
-    work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights) for name in variants]
+    work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights, seed, split)
+            for name in variants for seed in seeds]
     start = time.perf_counter()
     if jobs == 1:
         rows = [run_variant(job) for job in work]
@@ -165,16 +180,18 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
             rows = []
             for row in pool.imap(run_variant, work):     # imap keeps the order of the variants
                 rows.append(row)
-                print(f"  {row['name']}: AP@0.5 {row['final']['ap@0.5']}, trained in {row['train_s']} s",
-                      flush=True)
-    results = {"steps": steps, "seed": get_config("tiny").train.seed, "data": str(data),
-               "val_data": str(val_data), "split": "val",
+                print(f"  {row['name']} seed {row['seed']}: AP@0.5 {row['final']['ap@0.5']}, trained in "
+                      f"{row['train_s']} s", flush=True)
+    results = {"steps": steps, "seed": seeds[0], "seeds": list(seeds), "data": str(data),
+               "val_data": str(val_data), "split": split,
                "batch_size": get_config("tiny").train.batch_size, "jobs": jobs,
                "wall_s": round(time.perf_counter() - start, 1),
                "command": f"python -m minidetra ablate --out {out} --steps {steps} --jobs {jobs}"
                           + ("" if str(data) == "data_tiny" else f" --data {data}")
                           + ("" if str(val_data) == "data_tiny" else f" --val-data {val_data}")
-                          + ("" if tuple(variants) == DEFAULT_VARIANTS else " --variants " + " ".join(variants)),
+                          + ("" if tuple(variants) == DEFAULT_VARIANTS else " --variants " + " ".join(variants))
+                          + ("" if tuple(seeds) == (0,) else " --seeds " + " ".join(map(str, seeds)))
+                          + ("" if split == "val" else f" --split {split}"),
                "variants": rows}
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "results.md").write_text(format_markdown(results))
@@ -185,6 +202,11 @@ def _cell(key: str, value: float | None) -> str:
     if value is None:
         return "n/a"
     return f"{100 * value:.1f}" if key.startswith(("ap", "occ", "traj", "mr")) else f"{value:.2f}"
+
+
+def _label(row: dict, results: dict) -> str:
+    """A row's variant name, with its seed when the table holds several seeds."""
+    return f"{row['name']} (seed {row['seed']})" if len(results.get("seeds", [0])) > 1 else row["name"]
 
 
 def format_markdown(results: dict) -> str:
@@ -200,7 +222,7 @@ def format_markdown(results: dict) -> str:
              f"Command: `{results['command']}` ({results['wall_s'] / 60:.0f} min)", "",
              "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in results["variants"]:
-        cells = [row["name"], row["paper_row"]] + [_cell(k, row["final"][k]) for k in order]
+        cells = [_label(row, results), row["paper_row"]] + [_cell(k, row["final"][k]) for k in order]
         lines.append("| " + " | ".join(cells) + " |")
     recall = results["variants"][0]["relaxed"]["recall"] if results["variants"] else RELAXED_RECALL
     lines += ["", f"Forecasting of the final block at {100 * recall:.0f} % recall (a looser operating point than the "
@@ -210,7 +232,7 @@ def format_markdown(results: dict) -> str:
               "|---|---|---|---|---|---|---|---|"]
     for row in results["variants"]:
         rel, loss = row["relaxed"], row["val_loss"]
-        cells = [row["name"]] + [_cell(k, rel[k]) for k in ("mr@6", "ade@1", "ade@6", "fde@6")] + \
+        cells = [_label(row, results)] + [_cell(k, rel[k]) for k in ("mr@6", "ade@1", "ade@6", "fde@6")] + \
                 [f"{loss[k]:.3f}" for k in ("init", "det", "for")]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -228,7 +250,7 @@ def run_ablate(args: argparse.Namespace) -> int:
         print(f"error: unknown variants {unknown}; choose from {sorted(VARIANTS)}", file=sys.stderr)
         return 1
     results = run_ablations(args.out, args.steps, args.variants, args.jobs, args.data, args.keep_weights,
-                            args.val_data)
+                            args.val_data, args.seeds, args.split)
     print((args.out / "results.md").read_text())
     print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} in {results['wall_s'] / 60:.1f} min")
     return 0
@@ -248,4 +270,8 @@ def add_ablate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--val-data", type=Path, default=Path("data_tiny"),
                    help="data folder whose val split evaluates them (default data_tiny)")
     p.add_argument("--keep-weights", action="store_true", help="keep each variant's last.pt")
+    p.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="S",
+                   help="training seeds: every variant is trained once per seed (default 0); their spread is "
+                        "the noise floor of the table")
+    p.add_argument("--split", default="val", help="split of --val-data that evaluates the variants (default val)")
     p.set_defaults(func=run_ablate)

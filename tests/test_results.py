@@ -365,3 +365,27 @@ def test_target_checks_and_report_cells_on_hand_made_results():
     assert cell({"ap@0.5": 0.9512, "ci": {"ap@0.5": [0.94, 0.96]}}, "ap@0.5") == "95.1 [94.0, 96.0]"
     assert cell({"ade@6": None}, "ade@6") == "n/a"
     assert "(-7.0)" in rotations_table([results, turned])                      # AP@0.5 97 -> 90: -7 points
+
+
+def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
+    """A variant's eval.json is reused for the same job; another --steps (or seed) trains it again."""
+    import minidetra.ablations as ablations
+    import minidetra.train as train_module
+
+    trained = []
+
+    def fake_train(cfg, run, data, progress=False):
+        trained.append((cfg.train.steps, cfg.train.seed))
+        (Path(run) / "last.pt").write_bytes(b"weights")
+        return [{"total": 1.0}]
+
+    monkeypatch.setattr(train_module, "train", fake_train)
+    monkeypatch.setattr(ablations, "evaluate_variant", lambda ckpt, data, split: {"final": {"ap@0.5": 0.5}})
+    job = lambda steps, seed: ("full", steps, str(tmp_path), "data_tiny", "data_tiny", 1, False, seed, "val")
+    first = ablations.run_variant(job(5, 0))
+    assert ablations.run_variant(job(5, 0)) == first and trained == [(5, 0)]     # same job: reused
+    ablations.run_variant(job(7, 0))                                              # another budget: trained again
+    ablations.run_variant(job(5, 1))                                              # another seed: its own run
+    assert trained == [(5, 0), (7, 0), (5, 1)]
+    assert json.loads((tmp_path / "full" / "seed0" / "eval.json").read_text())["steps"] == 7
+    assert not list(tmp_path.glob("full/seed*/*.pt"))                             # weights removed by default
