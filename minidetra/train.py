@@ -23,7 +23,8 @@ machine and thread count: float reductions are not bit-identical across thread c
 A non-finite loss term or gradient norm stops training with a `TrainingError` naming the step and the term;
 nothing after the last good checkpoint is saved.
 
-Differences from the paper: batch 4 and 1200 steps at `tiny` instead of batch 16 and 240k steps; AdamW's weight
+Differences from the paper: batch 4 and 2500 steps at `tiny` instead of batch 16 and 240k steps, on scenes
+rotated about the ego at random (`TrainConfig.augment_rotate`; the paper describes no augmentation); AdamW's weight
 decay is applied to weight matrices and conv kernels only, not to biases, norms and the query parameters
 (the nanoGPT convention; the paper does not say). No learning-rate warm-up (the paper mentions none).
 """

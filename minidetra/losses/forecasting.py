@@ -1,7 +1,7 @@
 """Forecasting refinement loss L_for of one refinement block (paper §3.3 "Forecasting refinement loss").
 
-Each waypoint of each mode is an isotropic-per-axis Laplacian with location mu = (mu_x, mu_y) and scale
-sigma = (sigma_x, sigma_y); the mode logits weight the mixture. Winner-takes-all (WTA):
+Each waypoint of each mode is a Laplacian with location mu = (mu_x, mu_y) and one scale per axis of the ego frame,
+sigma = (sigma_x, sigma_y) (independent along x and y, so not isotropic); the mode logits weight the mixture. Winner-takes-all (WTA):
 
 1. only true-positive detections are supervised: matched predictions whose IoU with their object is > tp_iou;
 2. the *winner* mode f* is the one whose centroids mu are closest to the ground truth (mean L2 distance over

@@ -15,7 +15,8 @@ OccAP judges detection and forecasting together, without any matching: both are 
    positives, false positives and false negatives over all cells (all time steps, all scenes of the split) gives
    precision(tau) and recall(tau) (strictly greater, so a cell no detection covers is never "occupied", not
    even at tau = 0, and an empty prediction scores 0), and OccAP is the area under that curve,
-   sum_k (R_k - R_{k+1}) P_k over thresholds in decreasing order (R = 0 above the highest threshold).
+   sum_k (R_k - R_{k+1}) P_k over thresholds tau_0 < tau_1 < ... in increasing order (recall falls as tau
+   rises; R = 0 above the highest threshold).
 
 Rasterisation is vectorised: each box only tests the cell centres of a square window around it
 (point-in-rotated-box test in the box frame), so the cost grows with box area, not grid area.
