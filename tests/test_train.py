@@ -136,7 +136,9 @@ def test_train_and_evaluate_commands(tmp_path, capsys, monkeypatch):
     assert "i=0" in printed and "i=2" in printed and "AP@0.5" in printed
     results = json.loads(out_json.read_text())
     assert [r["block"] for r in results["blocks"]] == [0, 1, 2]
-    assert set(results["final"]) == set(RESULT_KEYS) and results["final"] == results["blocks"][-1]
+    # SPEC §8 keys, plus the 95 % intervals the CLI adds by default (one per metric)
+    assert set(results["final"]) == set(RESULT_KEYS) | {"ci"} and results["final"] == results["blocks"][-1]
+    assert set(results["final"]["ci"]) == set(RESULT_KEYS) - {"block"}
     for row in results["blocks"]:
         assert all(row[k] is None or 0.0 <= row[k] <= 1.0 for k in ("ap@0.3", "ap@0.5", "ap@0.7"))
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt")]) == 1
