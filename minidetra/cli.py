@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 import time
 from pathlib import Path
@@ -34,9 +35,28 @@ def _generate_one(job: tuple[str, int, int, WorldConfig]) -> dict:
     return {"name": scene_file_name(index), "seed": seed, "sha256": sha}
 
 
-def run_generate_data(args: argparse.Namespace) -> int:
+def _generate_all(jobs: list[tuple], workers: int, split: str) -> list[dict]:
+    """Run the generation jobs (in `workers` processes) with a progress bar; the manifest entries in order."""
     from tqdm import tqdm
 
+    files: list[dict] = []
+    with tqdm(total=len(jobs), desc=f"generate {split}", unit="scene", file=sys.stderr) as bar:
+        if workers == 1:
+            for job in jobs:
+                files.append(_generate_one(job))
+                bar.update()
+        else:
+            import multiprocessing
+            with multiprocessing.get_context("spawn").Pool(workers) as pool:
+                for entry in pool.imap(_generate_one, jobs):     # imap keeps the order of the jobs
+                    files.append(entry)
+                    bar.update()
+    return files
+
+
+def run_generate_data(args: argparse.Namespace) -> int:
+    """Generate a split into a temporary folder and swap it in, so that an interrupted or failed run leaves the
+    data folder as it was; files the manifest does not list are never replaced or deleted."""
     if args.scenes < 0 or args.seed < 0 or args.workers < 1:
         raise SystemExit("error: --scenes and --seed must be >= 0 and --workers >= 1")
     out: Path = args.out
@@ -52,29 +72,36 @@ def run_generate_data(args: argparse.Namespace) -> int:
     existing = sorted(split_dir.glob("*.npz")) if split_dir.is_dir() else []
     if (args.split in manifest["splits"] or existing) and not args.overwrite:
         raise DataError(split_dir, f"split '{args.split}' already exists; pass --overwrite to replace it")
-    for path in existing:                              # --overwrite: the old split goes entirely
-        path.unlink()
-    split_dir.mkdir(parents=True, exist_ok=True)
-
-    jobs = [(split_dir / scene_file_name(i), i, scene_seed(args.seed, args.split, i), world)
-            for i in range(args.scenes)]
+    owned = {f["name"] for f in manifest["splits"].get(args.split, {}).get("files", [])}
+    strangers = [p.name for p in existing if p.name not in owned]
+    if strangers:                                      # not ours to replace or delete
+        raise DataError(split_dir, f"holds {len(strangers)} scene file(s) the manifest does not list "
+                                   f"({', '.join(strangers[:3])}{', ...' if len(strangers) > 3 else ''}); "
+                                   f"move them away first")
+    # 1) generate into a temporary folder beside the split: an interruption leaves the old split as it was
+    tmp = out / f".{args.split}.generating-{os.getpid()}"
+    tmp.mkdir(parents=True)
+    jobs = [(tmp / scene_file_name(i), i, scene_seed(args.seed, args.split, i), world) for i in range(args.scenes)]
     start = time.perf_counter()
-    bar = tqdm(total=len(jobs), desc=f"generate {args.split}", unit="scene", file=sys.stderr)
-    if args.workers == 1:
-        files = []
-        for job in jobs:
-            files.append(_generate_one(job))
-            bar.update()
-    else:
-        import multiprocessing
-        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
-            files = []
-            for entry in pool.imap(_generate_one, jobs):     # imap keeps the order of the jobs
-                files.append(entry)
-                bar.update()
-    bar.close()
+    try:
+        files = _generate_all(jobs, args.workers, args.split)
+    except BaseException as err:
+        for path in tmp.iterdir():                     # only what this run wrote
+            path.unlink()
+        tmp.rmdir()
+        if isinstance(err, KeyboardInterrupt):
+            print(f"interrupted; {split_dir} and {manifest_path} are as they were", file=sys.stderr)
+            return 130
+        raise
+    # 2) swap in: the new scenes, then the manifest (atomic), then the old scenes the new split no longer has
+    split_dir.mkdir(parents=True, exist_ok=True)
+    for entry in files:
+        os.replace(tmp / entry["name"], split_dir / entry["name"])
+    tmp.rmdir()
     manifest["splits"][args.split] = {"base_seed": args.seed, "num_scenes": len(files), "files": files}
     write_manifest(out, manifest)
+    for name in owned - {entry["name"] for entry in files}:
+        (split_dir / name).unlink(missing_ok=True)
     size = sum((split_dir / f["name"]).stat().st_size for f in files)
     print(f"wrote {len(files)} {args.split} scenes ({size / 1e6:.1f} MB) to {split_dir} in "
           f"{time.perf_counter() - start:.1f} s; manifest: {manifest_path}")

@@ -106,3 +106,43 @@ def test_help_lists_the_commands(capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit) as exit_info:
         main(["no-such-command"])
     assert exit_info.value.code == 2
+
+
+def test_overwrite_interrupted_leaves_the_old_split_and_foreign_files_alone(tmp_path: Path, capsys, monkeypatch) -> None:
+    """Ctrl-C during `generate-data --overwrite` keeps the old scenes and manifest (check-data still passes, no
+    temporary folder is left); an overwrite that completes drops old scenes the new split no longer has; and a
+    scene file the manifest does not list is never replaced or deleted."""
+    import minidetra.cli as cli
+
+    out = tmp_path / "gen"
+    assert main(["generate-data", "--split", "val", "--scenes", "3", "--seed", "6", "--out", str(out)]) == 0
+    old_bytes = {p.name: p.read_bytes() for p in (out / "val").iterdir()}
+    old_manifest = read_manifest(out)
+    real = cli._generate_one
+    calls = {"n": 0}
+
+    def ctrl_c_at_the_second_scene(job):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(job)
+
+    monkeypatch.setattr(cli, "_generate_one", ctrl_c_at_the_second_scene)
+    capsys.readouterr()
+    assert main(["generate-data", "--split", "val", "--scenes", "4", "--seed", "7", "--out", str(out),
+                 "--overwrite"]) == 130
+    assert "interrupted" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in (out / "val").iterdir()} == old_bytes
+    assert read_manifest(out) == old_manifest and sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "val"]
+    assert main(["check-data", str(out)]) == 0
+    monkeypatch.setattr(cli, "_generate_one", real)
+    assert main(["generate-data", "--split", "val", "--scenes", "2", "--seed", "7", "--out", str(out),
+                 "--overwrite"]) == 0                                   # 3 old scenes -> 2 new ones
+    assert sorted(p.name for p in (out / "val").iterdir()) == ["scene_00000.npz", "scene_00001.npz"]
+    assert main(["check-data", str(out)]) == 0
+    stranger = out / "val" / "scene_00099.npz"
+    stranger.write_bytes(b"someone else's file")
+    capsys.readouterr()
+    assert main(["generate-data", "--split", "val", "--scenes", "2", "--seed", "8", "--out", str(out),
+                 "--overwrite"]) == 1
+    assert "does not list" in capsys.readouterr().err and stranger.read_bytes() == b"someone else's file"
