@@ -70,17 +70,11 @@ print(json.dumps({"step_s": sorted(times)[len(times) // 2], "batch_size": bs}))
 
 def matmul_rate(threads: int, n: int = 2048, repeats: int = 3) -> float:
     """This machine's fp32 matrix-product rate (GFLOP/s) at `threads` threads: best of `repeats` n x n products."""
+    from minidetra.benchmarks.attention import min_time_ms
+
     torch.set_num_threads(threads)
     a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = min(_timed(lambda: a @ b) for _ in range(repeats))
-    return 2 * n ** 3 / best / 1e9
-
-
-def _timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
+    return 2 * n ** 3 / (min_time_ms(lambda: a @ b, repeats) / 1e3) / 1e9
 
 
 def _stage_modules(model: torch.nn.Module) -> list[tuple[str, torch.nn.Module]]:

@@ -56,12 +56,11 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from minidetra.config import WorldConfig
-from minidetra.data.schema import SCENE_ARRAYS
+from minidetra.data.schema import SCENE_ARRAYS, float32_angles
 from minidetra.geometry import wrap_angle
 
 POINT_MARGIN = 0.15   # m; a point this close to a box counts as on it (LiDAR range noise std is 0.02 m)
 GROUND_Z = 0.05       # m; points at or below this height count as ground hits
-_PI32 = np.nextafter(np.float32(np.pi), np.float32(0.0))   # largest float32 <= pi, as in minidetra.sim.scene
 
 # array -> (x column, y column, heading column or None): every position that moves with the frame
 FRAME_ARRAYS: dict[str, tuple[int, int, int | None]] = {
@@ -74,7 +73,7 @@ OBJECT_ARRAYS = tuple(k for k, (_, shape, _) in SCENE_ARRAYS.items() if shape[:1
 
 def _headings32(theta: np.ndarray) -> np.ndarray:
     """float64 headings -> float32 in (-pi, pi] (the float32 cast could round a wrapped pi up past pi)."""
-    return np.clip(wrap_angle(theta).astype(np.float32), -_PI32, _PI32)
+    return float32_angles(wrap_angle(theta))
 
 
 def _in_square(xy: np.ndarray, half: float) -> np.ndarray:

@@ -64,5 +64,13 @@ SCENE_ARRAYS: dict[str, tuple[np.dtype, tuple, str]] = {
 
 BEHAVIOURS = ("parked", "stopped", "cruising", "slowing", "turning")
 
+PI_FLOAT32 = np.nextafter(np.float32(np.pi), np.float32(0.0))   # the largest float32 <= pi
+
+
+def float32_angles(angles: np.ndarray) -> np.ndarray:
+    """Angles already wrapped to (-pi, pi] (float64) -> float32 that still lie in (-pi, pi]: the cast alone can
+    round an angle just below pi up to float32(pi) > pi. Every heading stored in a scene goes through this."""
+    return np.clip(np.asarray(angles).astype(np.float32), -PI_FLOAT32, PI_FLOAT32)
+
 FIXED_SIZES = {"H": 5, "Tf": 10}
 

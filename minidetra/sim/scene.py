@@ -38,13 +38,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from minidetra.config import WorldConfig
-from minidetra.data.schema import BEHAVIOURS, FORMAT_VERSION
+from minidetra.data.schema import BEHAVIOURS, FORMAT_VERSION, float32_angles
 from minidetra.sim.lidar import lidar_sweep
 from minidetra.sim.roads import RoadNetwork, sample_road_network
 from minidetra.sim.traffic import LaneTable, Run, SignalPlan, Traffic, simulate, spawn_traffic
 
 SLOWING_DROP = 3.0                 # m/s: a speed drop larger than this within the horizon is "slowing"
-_PI32 = np.nextafter(np.float32(np.pi), np.float32(0.0))    # largest float32 <= pi (angles stay in (-pi, pi])
 
 
 @dataclass
@@ -115,7 +114,7 @@ def to_frame(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
 
 def _angles32(a: np.ndarray) -> np.ndarray:
     """float32 angles that still satisfy -pi < a <= pi after the cast."""
-    return np.clip(wrap_angle(a).astype(np.float32), -_PI32, _PI32)
+    return float32_angles(wrap_angle(a))
 
 
 def _pose32(pose: np.ndarray) -> np.ndarray:
