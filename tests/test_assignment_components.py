@@ -64,6 +64,7 @@ def cell_centres(H: int, W: int) -> torch.Tensor:
     return torch.stack([(2 * cols + 1) / W - 1, (2 * rows + 1) / H - 1], -1).reshape(-1, 2)
 
 
+@pytest.mark.assignment("deformable_sampling")
 def test_ms_deform_sample_reads_cell_centres_and_zeros_outside():
     """Two levels, two heads, one point per level. Query q samples cell q of level 0 and, on level 1, either a
     cell centre or a point far outside; weights 1 and 0.5. The output is the sum of those cells' values (zero
@@ -89,6 +90,7 @@ def test_ms_deform_sample_reads_cell_centres_and_zeros_outside():
             torch.testing.assert_close(out[0, q, h * dh:(h + 1) * dh], expected)
 
 
+@pytest.mark.assignment("deformable_sampling")
 def test_ms_deform_sample_gradients_match_finite_differences():
     gen = torch.Generator().manual_seed(1)
     shapes = [(3, 4), (2, 3)]
@@ -100,6 +102,7 @@ def test_ms_deform_sample_gradients_match_finite_differences():
 
 
 # ---------------------------------------------------------------------------------------------- matching
+@pytest.mark.assignment("hungarian_matching")
 def test_matching_cost_matches_a_naive_loop(independent_iou):
     gen = torch.Generator().manual_seed(0)
     m = HungarianMatcher(cost_class=0.7, cost_l1=0.3, cost_giou=1.4, focal_alpha=0.25, focal_gamma=2.0)
@@ -110,6 +113,7 @@ def test_matching_cost_matches_a_naive_loop(independent_iou):
     np.testing.assert_allclose(cost.numpy(), naive_cost(m, boxes, logits, gt), atol=1e-9)
 
 
+@pytest.mark.assignment("hungarian_matching")
 @pytest.mark.parametrize("n, m", [(1, 1), (4, 4), (2, 5), (5, 2)])
 def test_matching_equals_brute_force(independent_iou, n, m):
     gen = torch.Generator().manual_seed(10 * n + m)
@@ -124,6 +128,7 @@ def test_matching_equals_brute_force(independent_iou, n, m):
         assert pred_idx.tolist() == sorted(pred_idx.tolist())
 
 
+@pytest.mark.assignment("hungarian_matching")
 def test_matching_recovers_a_permutation(independent_iou):
     gen = torch.Generator().manual_seed(3)
     gt = random_boxes(5, gen, spread=15.0)[None]                           # well separated
@@ -133,6 +138,7 @@ def test_matching_recovers_a_permutation(independent_iou):
     assert pred_idx.tolist() == [0, 1, 2, 3, 4] and gt_idx.tolist() == perm.tolist()
 
 
+@pytest.mark.assignment("hungarian_matching")
 def test_matching_with_padding_and_empty_scenes(independent_iou):
     gen = torch.Generator().manual_seed(4)
     B, N, M = 3, 6, 4
@@ -152,6 +158,7 @@ def test_matching_with_padding_and_empty_scenes(independent_iou):
 
 
 # ---------------------------------------------------------------------------------------------- WTA loss
+@pytest.mark.assignment("wta_loss")
 def test_wta_supervises_only_the_closest_mode(independent_iou):
     block, batch, matches = forecasting_case()
     out = forecasting_loss(block, batch, matches, config())
@@ -167,6 +174,7 @@ def test_wta_supervises_only_the_closest_mode(independent_iou):
     assert (block["scale"].grad[0, 0, [0, 2]] == 0).all()
 
 
+@pytest.mark.assignment("wta_loss")
 def test_wta_ignores_invalid_steps_and_non_tp_detections(independent_iou):
     block, batch, matches = forecasting_case()
     batch["future_valid"][0, 0, 2:] = False
@@ -180,6 +188,7 @@ def test_wta_ignores_invalid_steps_and_non_tp_detections(independent_iou):
     assert zero["loss"].item() == 0 and float(zero["num_tp"]) == 0
 
 
+@pytest.mark.assignment("wta_loss")
 def test_wta_batched_equals_per_object_loop(independent_iou):
     """Two scenes, four matches (one not a true positive), random valid steps: the loss equals a plain loop."""
     gen = torch.Generator().manual_seed(7)
@@ -219,6 +228,7 @@ def test_wta_batched_equals_per_object_loop(independent_iou):
 
 
 # ---------------------------------------------------------------------------------------------- metrics
+@pytest.mark.assignment("forecasting_metrics")
 def test_forecasting_metrics_match_a_naive_loop():
     """Ten objects detected exactly (IoU given as the identity), scores falling: recall reaches 80 % at the
     8th detection, so the 8 best-scored objects are evaluated, with 8 modes (K = 6 takes the 6 most probable)

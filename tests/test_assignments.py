@@ -183,11 +183,10 @@ def test_grade_scores_each_assignment_of_a_toy_student(tmp_path):
     text = toy.read_text()
     stub = text[text.index("    raise NotImplementedError("):text.index("\n\n\nclass Shape")]
     toy.write_text(text.replace(stub, "    return w + h if w else 0.0", 1))
-    (out / "minidetra/broken.py").write_text("def oops(:\n")
+    (out / "minidetra/broken.py").write_text("def oops(:\n")      # not a student file: never graded
     report = grade(out, names=["rect", "twice"], assignments=TOY_ASSIGNMENTS, junit=tmp_path / "all.xml",
-                   junit_dir=tmp_path / "junit")
-    assert Path(report["package_file"]) == out / "minidetra/__init__.py"       # the copy, not the work tree
-    assert len(report["import_errors"]) == 1 and report["import_errors"][0].startswith("minidetra.broken: SyntaxError")
+                   junit_dir=tmp_path / "junit", reference=repo)
+    assert report["from_submission"] == ["minidetra/toy.py"] and report["import_errors"] == []
     rect, twice = report["assignments"]
     assert (rect["passed"], rect["total"], twice["passed"], twice["total"]) == (1, 3, 3, 4)
     assert (report["passed"], report["total"]) == (4, 7)
@@ -213,14 +212,18 @@ def test_grade_scores_each_assignment_of_a_toy_student(tmp_path):
     assert json.loads(json.dumps(report)) == report                           # the JSON report is plain data
 
 
-def test_grade_refuses_a_folder_whose_package_resolves_elsewhere(tmp_path):
-    """Without its __init__.py the copy's `minidetra` is a namespace package, which an editable install of the
-    work tree extends: the tests could import the reference code, so grading refuses."""
-    out = tmp_path / "student"
-    make_student_version(make_toy_repo(tmp_path / "repo"), out, assignments=TOY_ASSIGNMENTS)
+def test_grade_takes_the_package_from_the_reference_and_refuses_a_reference_without_it(tmp_path):
+    """The package's __init__.py is not a student file: a submission without it is graded as usual. Without it in
+    the reference, `minidetra` would be a namespace package that an editable install of another work tree could
+    extend, so grading refuses, with a one-line error."""
+    repo, out = make_toy_repo(tmp_path / "repo"), tmp_path / "student"
+    make_student_version(repo, out, assignments=TOY_ASSIGNMENTS)
     (out / "minidetra/__init__.py").unlink()
-    with pytest.raises(GradeError, match=r"`import minidetra` in .* resolved to .*grading would test the wrong code"):
-        grade(out, assignments=TOY_ASSIGNMENTS)
+    report = grade(out, assignments=TOY_ASSIGNMENTS, reference=repo)
+    assert (report["passed"], report["total"], report["from_submission"]) == (0, 7, ["minidetra/toy.py"])
+    (repo / "minidetra/__init__.py").unlink()
+    with pytest.raises(GradeError, match=r"^\S+repo: not a reference repository \(it has no minidetra/__init__.py\)"):
+        grade(out, assignments=TOY_ASSIGNMENTS, reference=repo)
 
 
 # ------------------------------------------------------------------------------------------------ the real repo
@@ -243,10 +246,17 @@ def test_registry_points_at_existing_notebook_sections_and_tests():
                     for line in "".join(c["source"]).splitlines() if line.startswith("#")}
         assert a.section in headings, (a.name, a.notebook)
         assert all(p.section in headings for p in a.parts if p.section), (a.name, a.notebook)
-        assert all((REPO / t.split("::")[0]).is_file() for t in a.tests), a.name
+        assert all((REPO / t.split("::")[0]).is_file() for t in (*a.tests, *a.marked_in)), a.name
         assert 10 <= a.minutes <= 90
     guide = (REPO / "docs/instructors.md").read_text()
     assert all(a.name in guide and a.notebook in guide for a in ASSIGNMENTS)
+    # a test marked for an assignment is graded only from the files its registry entry lists in `marked_in`
+    marked_in = {a.name: set(a.marked_in) for a in ASSIGNMENTS}
+    for file in sorted((REPO / "tests").glob("test_*.py")):
+        rel = file.relative_to(REPO).as_posix()
+        for name in re.findall(r"@pytest\.mark\.assignment\([\"']([^\"']*)[\"']\)", file.read_text()):
+            if rel != "tests/test_grading.py":                     # its toy assignments are not the registry's
+                assert rel in marked_in.get(name, ()), (rel, name)
 
 
 def functions(text: str) -> dict:
@@ -297,8 +307,7 @@ def student_report(student):
 @reference_only
 @pytest.mark.slow
 def test_student_version_imports_and_fails_each_assignment_at_its_own_stub(student, student_report):
-    out = student[0]
-    assert Path(student_report["package_file"]) == out / "minidetra" / "__init__.py"
+    assert student_report["from_submission"] == sorted({p.path for a in ASSIGNMENTS for p in a.parts})
     assert student_report["import_errors"] == []
     assert [a["name"] for a in student_report["assignments"]] == ALL
     for a, spec in zip(student_report["assignments"], ASSIGNMENTS):

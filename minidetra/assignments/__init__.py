@@ -5,12 +5,13 @@ Solution regions in minidetra's source are boxed by nbgrader's markers (`### BEG
 
     python -m minidetra.assignments list
     python -m minidetra.assignments make --out DIR [--only NAMES] [--force]
-    python -m minidetra.assignments grade [DIR] [--only NAMES] [--json OUT] [--junit OUT.xml] [--junit-dir DIR]
+    python -m minidetra.assignments grade [DIR] [--only NAMES] [--isolate] [--timeout S] [--json OUT] ...
     python -m minidetra.assignments audit [--restore-each]
 
 Files: `markers.py` (parse and rewrite regions), `registry.py` (the assignments), `make.py` (the student copy),
-`grade.py` (run the tests in a folder, score table, JSON / JUnit reports, the audit), `_pytest_driver.py`
-(the pytest process `grade` starts inside the graded folder).
+`grade.py` (score a submission, score table, JSON / JUnit reports, the audit), `tree.py` (the trusted copy of
+the reference a submission is graded in), `runner.py` (the test process, with a time limit per assignment),
+`_pytest_driver.py` (the pytest process `runner` starts inside the trusted tree).
 """
 from minidetra.assignments.grade import GradeError, audit, format_table, grade, restore_each, write_junit
 from minidetra.assignments.make import collect_regions, make_student_version, read_manifest, repository_files

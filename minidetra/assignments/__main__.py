@@ -2,8 +2,9 @@
 
     list                                    the assignments, their notebooks and expected effort
     make --out DIR [--only NAMES] [--force] a student version of this repository in DIR
-    grade [DIR] [--only NAMES] [--json OUT] [--junit OUT.xml] [--junit-dir DIR]
-                                            score table of the assignments' tests, run on the code in DIR
+    grade [DIR] [--only NAMES] [--isolate] [--timeout S] [--reference REPO] [--json OUT] [--junit OUT.xml]
+          [--junit-dir DIR]                 score table of the assignments' tests, run on the student files of
+                                            DIR in a trusted copy of the reference
     audit [--restore-each]                  check that every grading test passes on the reference and runs
                                             only its own assignment's solution regions
 
@@ -17,12 +18,10 @@ import json
 import sys
 from pathlib import Path
 
-from minidetra.assignments.grade import GradeError, audit, format_table, grade, restore_each
+from minidetra.assignments.grade import REPOSITORY, TIME_LIMIT_S, GradeError, audit, format_table, grade, restore_each
 from minidetra.assignments.make import make_student_version
 from minidetra.assignments.markers import MarkerError
 from minidetra.assignments.registry import ASSIGNMENTS
-
-REPOSITORY = Path(__file__).resolve().parents[2]   # the repository this package lives in
 
 
 def _names(values: list[str] | None) -> list[str] | None:
@@ -51,7 +50,7 @@ def _make(args: argparse.Namespace) -> int:
 
 def _grade(args: argparse.Namespace) -> int:
     report = grade(args.dir, names=_names(args.only), timeout=args.timeout, junit=args.junit,
-                   junit_dir=args.junit_dir)
+                   junit_dir=args.junit_dir, reference=args.reference, isolate=args.isolate)
     print(format_table(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
@@ -93,7 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     grade_p.add_argument("--json", type=Path, help="write the report as JSON")
     grade_p.add_argument("--junit", type=Path, help="write JUnit XML, one <testsuite> per assignment")
     grade_p.add_argument("--junit-dir", type=Path, help="write one JUnit XML file per assignment into this folder")
-    grade_p.add_argument("--timeout", type=float, default=1800.0, help="seconds for the whole test run")
+    grade_p.add_argument("--timeout", type=float, default=TIME_LIMIT_S,
+                         help=f"seconds for each assignment, and for collecting the tests (default {TIME_LIMIT_S:g})")
+    grade_p.add_argument("--isolate", action="store_true",
+                         help="grade each assignment alone, with the reference code for every other assignment")
+    grade_p.add_argument("--reference", type=Path, default=REPOSITORY,
+                         help="the reference repository whose tests grade DIR (default: this one)")
     grade_p.set_defaults(run=_grade)
 
     audit_p = sub.add_parser("audit", help="check that the grading tests isolate their assignments")

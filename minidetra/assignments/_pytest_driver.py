@@ -1,34 +1,42 @@
-"""Runs pytest for `grade` inside the folder being graded, and records what happened, one JSON line per event.
+"""The pytest process that `grade` starts in a trusted tree (see `tree.py`); it records what happened as JSON lines.
 
-Run as a script, never imported from the graded folder: `grade` starts
+Run as a script with an isolated interpreter, never imported from the tree: `runner.py` starts
 
-    python .../_pytest_driver.py --results OUT.jsonl --selectors SEL.json --package minidetra -- FILES ... ARGS
+    python -I -B .../_pytest_driver.py --tree TREE --results OUT.jsonl --plan PLAN.json --package minidetra
+        -- FILES ... PYTEST_ARGS
 
-with cwd = the graded folder and PYTHONPATH = the graded folder, so `import minidetra` is the student's copy.
-This file uses only the standard library and pytest; it removes its own folder from sys.path first, so nothing
-of the grader's minidetra is importable in the run.
+with cwd = TREE. `-I` ignores every PYTHON* variable and the user's site-packages and keeps the script's own
+folder off sys.path; the driver then puts TREE first, so `import minidetra` is the tree's copy. This file uses
+only the standard library and pytest.
 
-Lines written to OUT.jsonl:
+PLAN.json is `[{"name": assignment, "selectors": [node ids]}, ...]`. A test belongs to an assignment when it
+carries `@pytest.mark.assignment("<name>")` or matches one of its selectors (a file, `file::test` or
+`file::test[param]`); tests of no planned assignment are deselected, and the rest run grouped by assignment, in
+plan order, so that the grader can time each assignment on its own.
+
+Lines written to OUT.jsonl, each flushed at once (the grader reads them while the tests run):
+* {"type": "phase", "phase": "collect" | "assignment" | "imports" | "done", "name"}: a phase starts ("name":
+  the assignment); "done" is the last line of a run that was not cut short;
+* {"type": "collected", "tests": {assignment: [node ids, in run order]}} once collection is over;
 * {"type": "test", "nodeid", "outcome" ("passed" | "failed" | "error" | "skipped"), "message", "where",
-  "regions"} per selected test; "where" is the crash location "path:line" relative to the folder, "regions"
-  the solution regions the test ran (only for a version made with mode "trace");
+  "regions"} per test; "where" is the crash location "path:line" relative to the tree, "regions" the solution
+  regions the test ran (only for a version made with mode "trace");
 * {"type": "collect_error", "nodeid", "message"} per file that failed to import;
-* {"type": "import", "imported", "package_file", "package_path", "errors"} at the end: whether and where
+* {"type": "import", "imported", "package_file", "package_path", "errors"} after the tests: whether and where
   `import <package>` resolved (its __file__ and __path__), and the modules of the package that failed to
   import (so a syntax error in an untested module is reported too).
 """
 from __future__ import annotations
 
+import argparse
+import importlib
 import json
 import os
+import pkgutil
 import sys
+import traceback
 
-if __name__ == "__main__" and sys.path and os.path.abspath(sys.path[0]) == os.path.dirname(os.path.abspath(__file__)):
-    del sys.path[0]
-
-import importlib  # noqa: E402
-import pkgutil  # noqa: E402
-import traceback  # noqa: E402
+MARKER = "assignment"                           # @pytest.mark.assignment("<name>")
 
 _current: str | None = None                      # node id of the test that is running
 _hits: dict[str, set[str]] = {}                  # node id -> region keys it ran
@@ -62,30 +70,51 @@ def _location(report, root: str) -> tuple[str, str]:
 
 
 class GradePlugin:
-    def __init__(self, results: str, selectors: list[str], package: str, root: str, check_imports: bool) -> None:
+    def __init__(self, results: str, plan: list[dict], package: str, root: str, check_imports: bool) -> None:
         self.out = open(results, "a", encoding="utf-8")
-        self.selectors, self.package, self.root, self.check_imports = selectors, package, root, check_imports
+        self.plan, self.package, self.root, self.check_imports = plan, package, root, check_imports
+        self.owner: dict[str, str] = {}              # node id -> the assignment it runs under
         self.records: dict[str, dict] = {}
+        self.running: str | None = None              # the assignment whose tests are running
 
-    def _write(self, record: dict) -> None:
+    def write(self, record: dict) -> None:
         self.out.write(json.dumps(record) + "\n")
         self.out.flush()
 
+    def pytest_configure(self, config) -> None:
+        config.addinivalue_line("markers", f"{MARKER}(name): a grading test of that classroom assignment")
+
+    def _owners(self, item) -> list[str]:
+        """The planned assignments `item` grades: by its markers, then by the selectors."""
+        marked = {m.args[0] for m in item.iter_markers(MARKER) if m.args}
+        return [a["name"] for a in self.plan
+                if a["name"] in marked or any(_matches(item.nodeid, s) for s in a["selectors"])]
+
     def pytest_collection_modifyitems(self, config, items) -> None:
-        keep = [i for i in items if any(_matches(i.nodeid, s) for s in self.selectors)]
-        dropped = [i for i in items if i not in keep]
+        order = {a["name"]: i for i, a in enumerate(self.plan)}
+        owners = {item.nodeid: self._owners(item) for item in items}
+        keep = sorted((i for i in items if owners[i.nodeid]), key=lambda i: order[owners[i.nodeid][0]])
+        dropped = [i for i in items if not owners[i.nodeid]]
         if dropped:
             config.hook.pytest_deselected(items=dropped)
         items[:] = keep
+        self.owner = {i.nodeid: owners[i.nodeid][0] for i in keep}
+        tests = {a["name"]: [i.nodeid for i in keep if a["name"] in owners[i.nodeid]] for a in self.plan}
+        self.write({"type": "collected", "tests": tests})
 
     def pytest_collectreport(self, report) -> None:
         if report.failed:
             message, _ = _location(report, self.root)
-            self._write({"type": "collect_error", "nodeid": report.nodeid, "message": message})
+            self.write({"type": "collect_error", "nodeid": report.nodeid, "message": message})
+
+    def pytest_runtest_logstart(self, nodeid, location) -> None:
+        global _current
+        if self.owner[nodeid] != self.running:
+            self.running = self.owner[nodeid]
+            self.write({"type": "phase", "phase": "assignment", "name": self.running})
+        _current = nodeid
 
     def pytest_runtest_setup(self, item) -> None:
-        global _current
-        _current = item.nodeid
         item.user_properties.append(("nodeid", item.nodeid))     # lets `grade` regroup pytest's JUnit XML
 
     def pytest_runtest_logreport(self, report) -> None:
@@ -101,10 +130,15 @@ class GradePlugin:
         if report.when == "teardown":
             global _current
             record["regions"] = sorted(_hits.get(report.nodeid, ()))
-            self._write(record)
+            self.write(record)
             _current = None
 
     def pytest_sessionfinish(self, session) -> None:
+        self.write({"type": "phase", "phase": "imports", "name": None})
+        self.write({"type": "import", **self._import_check()})
+
+    def _import_check(self) -> dict:
+        """Where `import package` resolves, and (with check_imports) the modules of the package that fail."""
         errors, package_file, package_path, imported = [], None, [], False
         try:
             pkg = importlib.import_module(self.package)
@@ -121,37 +155,40 @@ class GradePlugin:
                 try:
                     importlib.import_module(info.name)
                 except BaseException as err:             # noqa: BLE001 - report anything, keep going
-                    if isinstance(err, SyntaxError) and err.filename:
-                        where = f" ({os.path.relpath(err.filename, self.root)}:{err.lineno})"
-                    else:
-                        frame = traceback.extract_tb(err.__traceback__)[-1:]
-                        where = f" ({os.path.relpath(frame[0].filename, self.root)}:{frame[0].lineno})" if frame else ""
-                    errors.append(f"{info.name}: {type(err).__name__}: {err}{where}")
+                    errors.append(f"{info.name}: {type(err).__name__}: {err}{self._where(err)}")
         except BaseException as err:                     # noqa: BLE001
             errors.append(f"{self.package}: {type(err).__name__}: {err}")
-        self._write({"type": "import", "imported": imported, "package_file": package_file,
-                     "package_path": package_path, "errors": errors})
-        self.out.close()
+        return {"imported": imported, "package_file": package_file, "package_path": package_path,
+                "errors": errors}
+
+    def _where(self, err: BaseException) -> str:
+        if isinstance(err, SyntaxError) and err.filename:
+            return f" ({os.path.relpath(err.filename, self.root)}:{err.lineno})"
+        frame = traceback.extract_tb(err.__traceback__)[-1:]
+        return f" ({os.path.relpath(frame[0].filename, self.root)}:{frame[0].lineno})" if frame else ""
 
 
 def main(argv: list[str]) -> int:
-    import argparse
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tree", required=True)
     parser.add_argument("--results", required=True)
-    parser.add_argument("--selectors", required=True)
+    parser.add_argument("--plan", required=True)
     parser.add_argument("--package", required=True)
     parser.add_argument("--no-import-check", action="store_true", help="do not import every module of the package")
     parser.add_argument("pytest_args", nargs=argparse.REMAINDER)
     args = parser.parse_args(argv)
     pytest_args = args.pytest_args[1:] if args.pytest_args[:1] == ["--"] else args.pytest_args
-    with open(args.selectors, encoding="utf-8") as f:
-        selectors = json.load(f)
-    sys.modules["_minidetra_trace"] = sys.modules[__name__]     # what traced code imports
-    import pytest
+    with open(args.plan, encoding="utf-8") as f:
+        plan = json.load(f)
+    import pytest                                                 # first: without pytest, no record at all
 
-    return int(pytest.main(pytest_args, plugins=[GradePlugin(args.results, selectors, args.package, os.getcwd(),
-                                                          not args.no_import_check)]))
+    sys.path.insert(0, os.path.abspath(args.tree))
+    sys.modules["_minidetra_trace"] = sys.modules[__name__]     # what traced code imports
+    plugin = GradePlugin(args.results, plan, args.package, os.getcwd(), not args.no_import_check)
+    plugin.write({"type": "phase", "phase": "collect", "name": None})
+    status = int(pytest.main(pytest_args, plugins=[plugin]))
+    plugin.write({"type": "phase", "phase": "done", "name": None, "status": status})
+    return status
 
 
 if __name__ == "__main__":

@@ -1,16 +1,18 @@
-"""Grade a folder: run each assignment's tests against the code in that folder and score them.
+"""Grade a submission: run each assignment's tests on the student's code, from a trusted tree, and score them.
 
-`grade(root)` starts one pytest process (see `_pytest_driver.py`) with cwd = root and PYTHONPATH = root, so
-that `import minidetra` is the copy in `root`, never the installed package; the driver reports where the
-package was imported from, and a folder whose package resolves elsewhere is refused. All assignments' tests
-run in that one process (collection and imports are paid once); the driver keeps only the selected tests and
-records, per test, its outcome and the first failure message with its location, e.g.
+`grade(root)` never runs pytest in the submission `root`. It copies the reference repository (by default the
+one this package lives in) into a temporary tree, takes from `root` only the files the graded assignments let
+students edit (`tree.py`), and runs the reference's tests there in a child process (`runner.py`); the
+submission's conftest files, pytest configuration, tests and other files are not used. Each assignment has
+its own time limit: a hang or crash fails that assignment only. The driver (`_pytest_driver.py`) records,
+per test, its outcome and the first failure message with its location, e.g.
 
     NotImplementedError: assignment rotated_iou: implement _clip_half_plane (...)   minidetra/geometry.py:97
 
-A test id of the registry that is not found (deleted test, or its file fails to import) counts as failed,
-with the reason. The report is a dict (written as JSON by the command line); `write_junit` turns pytest's
-JUnit XML into one <testsuite> per assignment, in one file or one file per assignment, for an LMS.
+An assignment's tests are those marked `@pytest.mark.assignment("<name>")` in its `marked_in` files and those
+its `tests` selectors name; a selector that matches nothing counts as failed, with the reason. The report is a
+dict (written as JSON by the command line); `write_junit` turns pytest's JUnit XML into one <testsuite> per
+assignment, in one file or one file per assignment, for an LMS.
 
 `audit(root)` grades a "trace" copy (reference code that records which solution regions each test runs) and
 checks that every grading test passes on the reference, runs at least one region of its own assignment and no
@@ -20,23 +22,24 @@ only that assignment restored, which must score full marks there and zero elsewh
 from __future__ import annotations
 
 import copy
-import json
-import os
-import subprocess
-import sys
 import tempfile
 import time
 import xml.etree.ElementTree as ET
+from dataclasses import dataclass
 from pathlib import Path
 
 from minidetra.assignments.make import make_student_version, read_manifest
 from minidetra.assignments.registry import ASSIGNMENTS, Assignment, get_assignments
+from minidetra.assignments.runner import Interruption, RunResult, run_plan
+from minidetra.assignments.tree import build_tree, pytest_config, student_files, submission_problems
 
-DRIVER = Path(__file__).with_name("_pytest_driver.py")
+REPOSITORY = Path(__file__).resolve().parents[2]   # the reference: the repository this package lives in
+TIME_LIMIT_S = 300.0                               # default limit of each assignment (and of collecting the tests)
 
 
 class GradeError(RuntimeError):
-    """The folder could not be graded at all (pytest did not run, or the package resolves elsewhere)."""
+    """The folder could not be graded at all (no such folder, no reference, pytest did not run, or the
+    package resolves outside the trusted tree)."""
 
 
 def _file_of(selector: str) -> str:
@@ -47,113 +50,153 @@ def _matches(nodeid: str, selector: str) -> bool:
     return nodeid == selector or nodeid.startswith(selector + "::") or nodeid.startswith(selector + "[")
 
 
-def _run_pytest(root: Path, selectors: list[str], files: list[str], package: str, workdir: Path,
-                timeout: float, check_imports: bool) -> tuple[list[dict], int, str, Path]:
-    results, junit = workdir / "results.jsonl", workdir / "junit.xml"
-    (workdir / "selectors.json").write_text(json.dumps(selectors), encoding="utf-8")
-    env = dict(os.environ, PYTHONPATH=str(root), PYTHONDONTWRITEBYTECODE="1", PYTEST_DISABLE_PLUGIN_AUTOLOAD="1")
-    env.pop("PYTEST_ADDOPTS", None)
-    command = [sys.executable, str(DRIVER), "--results", str(results), "--selectors", str(workdir / "selectors.json"),
-               "--package", package, *([] if check_imports else ["--no-import-check"]),
-               "--", *files, "-q", "-p", "no:cacheprovider", f"--junitxml={junit}", "-o", "junit_family=xunit2"]
-    try:
-        proc = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True, timeout=timeout)
-        code, output = proc.returncode, proc.stdout + proc.stderr
-    except subprocess.TimeoutExpired as err:
-        code = -1
-        partial = err.stdout.decode(errors="replace") if isinstance(err.stdout, bytes) else (err.stdout or "")
-        output = f"pytest timed out after {timeout:.0f} s\n{partial}"
-    records = []
-    if results.is_file():
-        records = [json.loads(line) for line in results.read_text(encoding="utf-8").splitlines() if line.strip()]
-    return records, code, output, junit
-
-
 def grade(root: Path, names: list[str] | None = None, assignments: tuple[Assignment, ...] = ASSIGNMENTS,
-          package: str = "minidetra", timeout: float = 1800.0, junit: Path | None = None,
-          junit_dir: Path | None = None, check_imports: bool = True) -> dict:
-    """Run the tests of each assignment in `root` and score them.
+          package: str = "minidetra", timeout: float = TIME_LIMIT_S, junit: Path | None = None,
+          junit_dir: Path | None = None, check_imports: bool = True, reference: Path | None = None,
+          isolate: bool = False) -> dict:
+    """Run the tests of each assignment on the student files of `root`, in a trusted copy of `reference`.
 
     Args:
-        root: the folder to grade (a student version, or the reference repository).
+        root: the submission (a student version), or any folder holding the files students edit.
         names: assignments to grade; None: those the folder's manifest says were stubbed, else all.
-        package: the package whose import location is checked (it must resolve inside root).
-        timeout: seconds for the whole pytest run; tests that did not finish count as failed.
+        package: the package whose import location is checked (it must resolve inside the trusted tree).
+        timeout: seconds for each assignment, and for collecting the tests; a hang fails that assignment only.
         junit / junit_dir: also write JUnit XML, one file with a <testsuite> per assignment / one file each.
         check_imports: also import every module of the package and report those that fail ("import_errors").
+        reference: the repository whose tests and other files are used (default: the one this package is in).
+        isolate: grade each assignment in its own tree, with the reference for every other assignment's files.
     Returns:
-        {"root", "package_file", "import_errors", "passed", "total", "seconds", "pytest_exit",
-         "assignments": [{"name", "title", "passed", "total", "score", "first_failure" (None or {"test",
-         "message", "where"}), "tests": [{"nodeid", "outcome", "message", "where", "regions"}]}]}
+        {"root", "reference", "isolate", "time_limit", "from_submission", "import_errors", "passed", "total",
+         "seconds", "pytest_exit", "assignments": [{"name", "title", "passed", "total", "score", "interrupted",
+         "first_failure" (None or {"test", "message", "where"}), "tests": [{"nodeid", "outcome", "message",
+         "where", "regions"}]}]}
     Raises:
-        GradeError when pytest could not run at all or `import package` resolves outside root.
+        GradeError when root or the reference is unusable, pytest could not run at all, or `import package`
+        resolves outside the trusted tree.
     """
     root = Path(root).resolve()
-    if names is None:
-        manifest = read_manifest(root)
-        if manifest is not None and manifest.get("mode") == "student" and manifest.get("stubbed"):
-            known = {a.name for a in assignments}
-            names = [n for n in manifest["stubbed"] if n in known] or None
-    chosen = get_assignments(names, assignments)
-    selectors = sorted({s for a in chosen for s in a.tests})
-    files = sorted({_file_of(s) for s in selectors if (root / _file_of(s)).is_file()})
+    reference = Path(reference if reference is not None else REPOSITORY).resolve()
+    _check_folders(root, reference, package)
+    if not timeout > 0:                                                     # NaN too
+        raise GradeError(f"--timeout must be a positive number of seconds, got {timeout}")
+    chosen = get_assignments(_default_names(root, names, assignments), assignments)
     start = time.perf_counter()
+    report = {"root": str(root), "reference": str(reference), "isolate": isolate, "time_limit": timeout,
+              "from_submission": [], "import_errors": [], "pytest_exit": 0, "assignments": []}
+    scored: dict[str, dict] = {}
     with tempfile.TemporaryDirectory(prefix="minidetra-grade-") as tmp:
-        records, code, output, junit_file = _run_pytest(root, selectors, files, package, Path(tmp), timeout,
-                                                        check_imports)
-        imports = [r for r in records if r["type"] == "import"]
-        if not imports and code not in (0, 1, 5, -1):
-            tail = "\n".join(output.strip().splitlines()[-15:])
-            raise GradeError(f"pytest could not run in {root} (exit status {code}):\n{tail}")
-        package_file = imports[-1]["package_file"] if imports else None
-        if imports and imports[-1]["imported"]:
-            _check_location(package, package_file, imports[-1]["package_path"], root)
-        tests = {r["nodeid"]: r for r in records if r["type"] == "test"}
-        collect_errors = {r["nodeid"]: r["message"] for r in records if r["type"] == "collect_error"}
-        report = {"root": str(root), "package_file": package_file,
-                  "import_errors": imports[-1]["errors"] if imports else [],
-                  "pytest_exit": code, "assignments": []}
-        if code == -1:
-            report["timeout"] = output.splitlines()[0]
-        for assignment in chosen:
-            report["assignments"].append(_score(assignment, root, tests, collect_errors, code == -1))
+        xml_files: list[Path] = []
+        for index, group in enumerate([[a] for a in chosen] if isolate else [chosen]):
+            workdir = Path(tmp) / f"run-{index}"
+            workdir.mkdir()
+            run = _run_group(root, reference, group, package, workdir, timeout, check_imports)
+            result = run.result
+            tests = {r["nodeid"]: r for r in result.records if r["type"] == "test"}
+            collect_errors = {r["nodeid"]: r["message"] for r in result.records if r["type"] == "collect_error"}
+            for a in group:
+                scored[a.name] = _score(a, run.tree, result.collected.get(a.name), tests, collect_errors,
+                                        result.interrupted.get(a.name), run.refused.get(a.name))
+            report["from_submission"] += run.copied
+            report["import_errors"] += [e for r in result.records if r["type"] == "import" for e in r["errors"]
+                                        if e not in report["import_errors"]]
+            if result.imports_interrupted is not None:
+                report["import_errors"].append(f"{package}: the import check {result.imports_interrupted.message}")
+            report["pytest_exit"] = result.exit_status
+            xml_files += result.junit
+        report["from_submission"] = sorted(set(report["from_submission"]))
+        report["assignments"] = [scored[a.name] for a in chosen]
         report["passed"] = sum(a["passed"] for a in report["assignments"])
         report["total"] = sum(a["total"] for a in report["assignments"])
         report["seconds"] = round(time.perf_counter() - start, 2)
         if junit is not None or junit_dir is not None:
-            write_junit(report, junit_file if junit_file.is_file() else None, junit, junit_dir)
+            write_junit(report, xml_files, junit, junit_dir)
     return report
 
 
-def _check_location(package: str, package_file: str | None, package_path: list[str], root: Path) -> None:
-    """Refuse a run whose `import package` is not the regular package inside root (e.g. the installed copy,
-    or a namespace package that an editable install extends with the work tree)."""
-    inside = root / package
-    if package_file is None or Path(package_file).resolve() != inside / "__init__.py" \
-            or any(Path(p).resolve() != inside for p in package_path):
-        raise GradeError(f"`import {package}` in {root} resolved to {package_file or package_path}, not to "
-                         f"{inside / '__init__.py'}; grading would test the wrong code")
+def _check_folders(root: Path, reference: Path, package: str) -> None:
+    if not root.is_dir():
+        raise GradeError(f"{root}: no such folder to grade")
+    if not (reference / package / "__init__.py").is_file():
+        raise GradeError(f"{reference}: not a reference repository (it has no {package}/__init__.py); "
+                         f"pass --reference")
 
 
-def _score(assignment: Assignment, root: Path, tests: dict, collect_errors: dict, timed_out: bool) -> dict:
-    results = []
-    for selector in assignment.tests:
-        found = [t for nodeid, t in tests.items() if _matches(nodeid, selector)]
-        if found:
-            results.extend(found)
-            continue
-        file = _file_of(selector)
-        if not (root / file).is_file():
-            reason = f"{file} does not exist"
-        elif file in collect_errors:
-            reason = f"{file} could not be collected: {collect_errors[file]}"
-        elif timed_out:
-            reason = "did not run: pytest timed out"
-        else:
-            reason = "no such test"
-        results.append({"nodeid": selector, "outcome": "missing", "message": reason, "where": file, "regions": []})
+def _default_names(root: Path, names: list[str] | None, assignments: tuple[Assignment, ...]) -> list[str] | None:
+    """`names`, or the assignments the submission's manifest says were stubbed (None: all). The manifest is the
+    student's file: instructors pass the names (`--only`) for a submission they did not hand out."""
+    if names is not None:
+        return names
+    try:
+        manifest = read_manifest(root)
+    except ValueError as err:
+        raise GradeError(f"{err}; pass --only NAMES") from None
+    if manifest is not None and manifest.get("mode") == "student" and isinstance(manifest.get("stubbed"), list):
+        known = {a.name for a in assignments}
+        return [n for n in manifest["stubbed"] if n in known] or None
+    return None
+
+
+@dataclass
+class _GroupRun:
+    """One trusted tree and its run. refused: {assignment: problem} for the assignments whose files the
+    submission lacks (they are not run); copied: the files taken from the submission."""
+
+    result: RunResult
+    refused: dict[str, str]
+    tree: Path
+    copied: list[str]
+
+
+def _run_group(root: Path, reference: Path, group: list[Assignment], package: str, workdir: Path,
+               timeout: float, check_imports: bool) -> _GroupRun:
+    """Build the trusted tree for the assignments of `group` in workdir and run their tests there."""
+    files = student_files(group)
+    problems = submission_problems(root, files)
+    refused = {a.name: next(problems[p.path] for p in a.parts if p.path in problems)
+               for a in group if any(p.path in problems for p in a.parts)}
+    runnable = [a for a in group if a.name not in refused]
+    test_dirs = {_file_of(s).split("/", 1)[0] for a in group for s in (*a.tests, *a.marked_in) if "/" in s}
+    tree, copied = workdir / "tree", [f for f in files if f not in problems]
+    build_tree(reference, root, copied, tree, package, test_dirs)
+    if not runnable:
+        return _GroupRun(RunResult(), refused, tree, copied)
+    test_files = sorted({_file_of(s) for a in runnable for s in (*a.tests, *a.marked_in)
+                         if (tree / _file_of(s)).is_file()})
+    result = run_plan(tree, [(a.name, list(a.tests)) for a in runnable], test_files,
+                      pytest_config(tree, workdir / "pytest.ini"), package, workdir, timeout, check_imports)
+    if isinstance(result, str):
+        raise GradeError(f"pytest could not run in the trusted copy of {reference}:\n{result}")
+    imports = [r for r in result.records if r["type"] == "import"]
+    if imports and imports[-1]["imported"]:
+        _check_location(package, imports[-1]["package_file"], imports[-1]["package_path"], tree)
+    return _GroupRun(result, refused, tree, copied)
+
+
+def _check_location(package: str, package_file: str | None, package_path: list[str], tree: Path) -> None:
+    """Refuse a run whose `import package` is not the regular package inside the tree (e.g. the installed
+    copy, or a namespace package that an editable install extends with another work tree)."""
+    inside = tree / package
+    if package_file is None or Path(package_file).resolve() != inside.resolve() / "__init__.py" \
+            or any(Path(p).resolve() != inside.resolve() for p in package_path):
+        raise GradeError(f"`import {package}` in the trusted tree resolved to {package_file or package_path}, "
+                         f"not to {inside / '__init__.py'}; grading would test the wrong code")
+
+
+def _score(assignment: Assignment, tree: Path, collected: list[str] | None, tests: dict, collect_errors: dict,
+           stop: Interruption | None, refused: str | None) -> dict:
+    """One assignment's row of the report: its collected tests' outcomes, and a "missing" entry for each
+    selector or marked file that gave no test. stop: why its run was cut short; refused: why it was not run."""
+    nodeids = [] if refused else (collected or [])
+    results = [tests.get(n) or _unfinished(n, stop) for n in nodeids]
+    wanted = [(s, [n for n in nodeids if _matches(n, s)]) for s in assignment.tests]
+    wanted += [(f, [n for n in nodeids if _file_of(n) == f]) for f in assignment.marked_in]
+    for selector, found in wanted:
+        if not found:
+            reason = refused or _why_missing(selector, assignment, tree, collect_errors, stop)
+            results.append({"nodeid": selector, "outcome": "missing", "message": reason,
+                            "where": _file_of(selector), "regions": []})
     seen, unique = set(), []
-    for r in results:                                  # two selectors may name the same test
+    for r in results:                                  # a test may be named twice (selector and marker)
         if r["nodeid"] not in seen:
             seen.add(r["nodeid"])
             unique.append(r)
@@ -161,9 +204,30 @@ def _score(assignment: Assignment, root: Path, tests: dict, collect_errors: dict
     failure = next((r for r in unique if r["outcome"] != "passed"), None)
     return {"name": assignment.name, "title": assignment.title, "passed": passed, "total": len(unique),
             "score": passed / len(unique) if unique else 0.0,
+            "interrupted": refused or (stop.message if stop is not None else None),
             "first_failure": None if failure is None else {"test": failure["nodeid"], "message": failure["message"],
                                                            "where": failure["where"]},
             "tests": unique}
+
+
+def _unfinished(nodeid: str, stop: Interruption | None) -> dict:
+    """The entry of a collected test that has no result: its assignment's run was cut short."""
+    outcome, message = (stop.outcome, stop.message) if stop is not None else ("missing", "did not run")
+    return {"nodeid": nodeid, "outcome": outcome, "message": message, "where": "", "regions": []}
+
+
+def _why_missing(selector: str, assignment: Assignment, tree: Path, collect_errors: dict,
+                 stop: Interruption | None) -> str:
+    file = _file_of(selector)
+    if not (tree / file).is_file():
+        return f"{file} does not exist"
+    if file in collect_errors:
+        return f"{file} could not be collected: {collect_errors[file]}"
+    if stop is not None:
+        return stop.message
+    if selector in assignment.marked_in:
+        return f"no test in {file} is marked @pytest.mark.assignment({assignment.name!r})"
+    return "no such test"
 
 
 def format_table(report: dict, width: int = 120) -> str:
@@ -192,16 +256,20 @@ def format_table(report: dict, width: int = 120) -> str:
     return "\n".join(lines)
 
 
-def write_junit(report: dict, pytest_xml: Path | None, merged: Path | None = None,
+_JUNIT_ELEMENT = {"failed": "failure", "skipped": "skipped"}     # other outcomes but "passed" are <error>
+
+
+def write_junit(report: dict, pytest_xml: list[Path], merged: Path | None = None,
                 per_assignment: Path | None = None) -> None:
     """Regroup pytest's JUnit XML by assignment: one <testsuite name=assignment> per assignment.
 
-    Tests missing from pytest's XML (not found, not collected) are written as <testcase> with an <error>.
+    Tests missing from pytest's XML (not found, not collected, cut short by a time limit) are written from the
+    report: a <testcase> with a <failure>, <skipped> or <error> for their outcome.
     merged: one file holding a <testsuites>; per_assignment: a folder with one `<name>.xml` each.
     """
     cases: dict[str, ET.Element] = {}
-    if pytest_xml is not None:
-        for case in ET.parse(pytest_xml).getroot().iter("testcase"):
+    for xml_file in pytest_xml:
+        for case in ET.parse(xml_file).getroot().iter("testcase"):
             prop = case.find("properties/property[@name='nodeid']")
             if prop is not None:
                 cases[prop.get("value")] = case
@@ -214,7 +282,9 @@ def write_junit(report: dict, pytest_xml: Path | None, merged: Path | None = Non
             case = copy.deepcopy(cases.get(t["nodeid"]))
             if case is None:
                 case = ET.Element("testcase", classname=a["name"], name=t["nodeid"], time="0")
-                ET.SubElement(case, "error", message=t["message"] or t["outcome"]).text = t["message"]
+                if t["outcome"] != "passed":
+                    tag = _JUNIT_ELEMENT.get(t["outcome"], "error")
+                    ET.SubElement(case, tag, message=t["message"] or t["outcome"]).text = t["message"]
             counts["tests"] += 1
             counts["failures"] += case.find("failure") is not None
             counts["errors"] += case.find("error") is not None
@@ -255,7 +325,7 @@ def audit(root: Path, assignments: tuple[Assignment, ...] = ASSIGNMENTS, package
         manifest = make_student_version(root, out, assignments=assignments, package=package, mode="trace",
                                         force=True)
         report = grade(out, names=[a.name for a in assignments], assignments=assignments, package=package,
-                       check_imports=False)
+                       check_imports=False, reference=root)
     owner = {r["region"]: r["assignment"] for r in manifest["regions"]}
     problems: list[str] = []
     ran: dict[str, set[str]] = {key: set() for key in owner}
@@ -289,7 +359,7 @@ def restore_each(root: Path, assignments: tuple[Assignment, ...] = ASSIGNMENTS, 
             out = Path(tmp) / "student"
             make_student_version(root, out, only=[n for n in everything if n != name], assignments=assignments,
                                  package=package)
-            report = grade(out, names=everything, assignments=assignments, package=package)
+            report = grade(out, names=everything, assignments=assignments, package=package, reference=root)
         for a in report["assignments"]:
             if a["name"] == name and a["passed"] != a["total"]:
                 problems.append(f"{name} restored alone: {a['passed']} / {a['total']}: {a['first_failure']}")

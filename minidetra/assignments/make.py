@@ -184,6 +184,17 @@ def make_student_version(root: Path, out: Path, only: list[str] | None = None,
 
 
 def read_manifest(root: Path) -> dict | None:
-    """The manifest of a student version, or None for a folder that `make` did not produce."""
+    """The manifest of a student version, or None for a folder that `make` did not produce.
+
+    Raises ValueError (one line naming the file) for a manifest that is not a JSON object."""
     path = Path(root) / MANIFEST
-    return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else None
+    if not path.is_file():
+        return None
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, RecursionError, ValueError) as err:
+        problem = f"{type(err).__name__}: {' '.join(str(err).split())[:120]}"
+        raise ValueError(f"{path}: not a JSON manifest ({problem})") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path}: not a JSON manifest (a {type(manifest).__name__}, not an object)")
+    return manifest

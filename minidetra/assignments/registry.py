@@ -1,8 +1,10 @@
 """The classroom assignments: what a student implements, where, which tests grade it, and what to read first.
 
-Each `Assignment` lists the functions that hold its solution regions (`parts`), the pytest node ids that grade
-it, the notebook section that explains the idea, and the expected effort. `python -m minidetra.assignments make`
-checks this list against the markers in the source (every part has a region, every region is listed), and
+Each `Assignment` lists the functions that hold its solution regions (`parts`), the tests that grade it (test
+files whose tests carry `@pytest.mark.assignment("<name>")`, and pytest node ids for tests in files that are not
+marked yet), the notebook section that explains the idea, and the expected effort.
+`python -m minidetra.assignments make` checks this list against the markers in the source (every part has a
+region, every region is listed), and
 `python -m minidetra.assignments audit` checks that every grading test runs its own assignment's regions and
 no other assignment's, so that a student's score on one assignment never depends on another.
 
@@ -39,7 +41,8 @@ class Assignment:
     parts: the functions with its solution regions. tests: pytest node ids that grade it, relative to the
     repository root ("file", "file::test" or "file::test[param]"). notebook, section: where the idea is
     explained (the stub points there; a part may name another section of the same notebook). minutes: expected
-    effort for a student who has read the notebook.
+    effort for a student who has read the notebook. marked_in: test files whose tests marked
+    `@pytest.mark.assignment("<name>")` also grade it (a marked test that is renamed is still graded).
     """
 
     name: str
@@ -49,6 +52,7 @@ class Assignment:
     notebook: str
     section: str
     minutes: int
+    marked_in: tuple[str, ...] = ()
 
 
 _GEOMETRY = "tests/test_geometry.py"
@@ -64,12 +68,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
         parts=(Part("minidetra/lidar/deformable.py", "ms_deform_sample",
                     "weighted bilinear samples of every level"),),
         tests=("tests/test_lidar_encoder.py::test_ms_deform_sample_matches_naive_loop",
-               "tests/test_lidar_encoder.py::test_msdeformattn_offset_of_one_cell_reads_the_neighbouring_cell",
-               f"{_COMPONENTS}::test_ms_deform_sample_reads_cell_centres_and_zeros_outside",
-               f"{_COMPONENTS}::test_ms_deform_sample_gradients_match_finite_differences"),
+               "tests/test_lidar_encoder.py::test_msdeformattn_offset_of_one_cell_reads_the_neighbouring_cell"),
         notebook="notebooks/01_lidar_encoder.ipynb",
         section="3. Multi-scale deformable attention (Zhu et al. 2020)",
         minutes=60,
+        marked_in=(_COMPONENTS,),
     ),
     Assignment(
         name="factorized_attention",
@@ -142,13 +145,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
                     "the matching cost of every (prediction, object) pair"),
                Part("minidetra/losses/matcher.py", "HungarianMatcher.__call__",
                     "the minimum-cost assignment of one scene")),
-        tests=(f"{_COMPONENTS}::test_matching_cost_matches_a_naive_loop",
-               f"{_COMPONENTS}::test_matching_equals_brute_force",
-               f"{_COMPONENTS}::test_matching_recovers_a_permutation",
-               f"{_COMPONENTS}::test_matching_with_padding_and_empty_scenes"),
+        tests=(),
         notebook="notebooks/08_learning.ipynb",
         section="5. Hungarian matching",
         minutes=40,
+        marked_in=(_COMPONENTS,),
     ),
     Assignment(
         name="wta_loss",
@@ -156,13 +157,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
         parts=(Part("minidetra/losses/forecasting.py", "winner_modes", "the choice of the winner mode"),
                Part("minidetra/losses/forecasting.py", "forecasting_loss",
                     "the Laplacian NLL of the winner and the mode cross-entropy")),
-        tests=("tests/test_losses.py::test_winner_uses_only_valid_steps",
-               f"{_COMPONENTS}::test_wta_supervises_only_the_closest_mode",
-               f"{_COMPONENTS}::test_wta_ignores_invalid_steps_and_non_tp_detections",
-               f"{_COMPONENTS}::test_wta_batched_equals_per_object_loop"),
+        tests=("tests/test_losses.py::test_winner_uses_only_valid_steps",),
         notebook="notebooks/08_learning.ipynb",
         section="7. The forecasting loss: Laplacian likelihood, winner takes all",
         minutes=45,
+        marked_in=(_COMPONENTS,),
     ),
     Assignment(
         name="forecasting_metrics",
@@ -172,11 +171,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
                     "the K = 1 and K = 6 metrics of each object")),
         tests=(f"{_METRICS}::test_ade_fde_hand_computed_and_valid_steps",
                f"{_METRICS}::test_k1_picks_most_probable_mode_and_k6_the_min_fde_mode",
-               f"{_METRICS}::test_miss_is_strictly_greater_than_two_metres",
-               f"{_COMPONENTS}::test_forecasting_metrics_match_a_naive_loop"),
+               f"{_METRICS}::test_miss_is_strictly_greater_than_two_metres"),
         notebook="notebooks/09_metrics.ipynb",
         section="2. Forecasting metrics (Argoverse 2 Motion definitions)",
         minutes=45,
+        marked_in=(_COMPONENTS,),
     ),
 )
 
