@@ -41,7 +41,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from minidetra.geometry import wrap_angle
+from minidetra.angles import wrap_angle
 from minidetra.metrics.bootstrap import percentile_intervals, resample_weights
 from minidetra.metrics.evaluate import MetricsConfig, point_metrics, with_intervals
 from minidetra.metrics.forecasting import METRIC_KEYS

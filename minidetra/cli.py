@@ -1,13 +1,19 @@
 """The command line: `python -m minidetra COMMAND ...` (SPEC §8, the public contract).
 
-Commands (each is one `_add_<command>` function that registers a sub-parser and points it at a `run_<command>`;
-later issues add `train`, `evaluate`, `bench` the same way, by appending to `COMMANDS`):
+Commands (each is one `_add_<command>` function in `COMMANDS` that registers a sub-parser and points it at a
+`run_<command>`; `train`, `evaluate` and `ablate` register parsers that live beside their code):
 
     python -m minidetra generate-data --split {train,val,test} --scenes N --seed S --out DIR [--workers 1]
     python -m minidetra check-data DIR
     python -m minidetra render SCENE.npz --out PNG
+    python -m minidetra train --config {tiny,paper} --out RUN_DIR [--data DIR] [--resume]
+    python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json FILE]
+    python -m minidetra bench [SUITE ...]
+    python -m minidetra ablate --out DIR [--variants NAME ...] [--steps N]
 
-Errors about data are one line on stderr, `error: <file>: <problem>`, and exit status 1.
+Errors (`minidetra.errors.MinidetraError`: bad data, an unusable run folder, an option out of range) are one line
+on stderr, `error: <message>` (for data `error: <file>: <problem>`), and exit status 1; a command stopped by
+Ctrl-C says what it kept and exits with status 130. `main` turns these errors into the line and the status.
 """
 from __future__ import annotations
 
@@ -22,6 +28,7 @@ from typing import Callable, Sequence
 from minidetra.config import WorldConfig
 from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, check_data, new_manifest, read_manifest,
                                save_scene, scene_file_name, scene_seed, write_manifest)
+from minidetra.errors import Interrupted, MinidetraError, UsageError
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -58,7 +65,7 @@ def run_generate_data(args: argparse.Namespace) -> int:
     """Generate a split into a temporary folder and swap it in, so that an interrupted or failed run leaves the
     data folder as it was; files the manifest does not list are never replaced or deleted."""
     if args.scenes < 0 or args.seed < 0 or args.workers < 1:
-        raise SystemExit("error: --scenes and --seed must be >= 0 and --workers >= 1")
+        raise UsageError("--scenes and --seed must be >= 0 and --workers >= 1")
     out: Path = args.out
     world = WorldConfig()
     manifest_path = out / MANIFEST_NAME
@@ -90,8 +97,7 @@ def run_generate_data(args: argparse.Namespace) -> int:
             path.unlink()
         tmp.rmdir()
         if isinstance(err, KeyboardInterrupt):
-            print(f"interrupted; {split_dir} and {manifest_path} are as they were", file=sys.stderr)
-            return 130
+            raise Interrupted(f"interrupted; {split_dir} and {manifest_path} are as they were") from None
         raise
     # 2) swap in: the new scenes, then the manifest (atomic), then the old scenes the new split no longer has
     split_dir.mkdir(parents=True, exist_ok=True)
@@ -172,7 +178,8 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------------
-# train / evaluate (issue 5): their parsers live beside their code, in minidetra/train.py and minidetra/evaluate.py
+# train / evaluate / bench / ablate: the parsers of train, evaluate and ablate live beside their code
+# ------------------------------------------------------------------------------------------------------------
 def _add_train(sub: argparse._SubParsersAction) -> None:
     from minidetra.train import add_train_parser
     add_train_parser(sub)
@@ -216,10 +223,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; minidetra's errors become one line on stderr and an exit status (module docstring)."""
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except DataError as err:
+    except Interrupted as err:                          # not a failure: the message says what was kept
+        print(err, file=sys.stderr)
+        return Interrupted.exit_code
+    except MinidetraError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except OSError as err:                              # e.g. an unreadable file or a full disk

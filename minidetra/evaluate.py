@@ -32,6 +32,7 @@ import torch
 
 from minidetra.checkpoint import CheckpointError, load_model
 from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.errors import UsageError
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.metrics import evaluate_blocks, format_table
 from minidetra.metrics.evaluate import merge_batches, predictions_from_output
@@ -117,9 +118,9 @@ def run_evaluate(args: argparse.Namespace) -> int:
 
 def _run_evaluate(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
-        raise SystemExit("error: --batch-size must be >= 1")
+        raise UsageError("--batch-size must be >= 1")
     if args.bootstrap < 0:
-        raise SystemExit("error: --bootstrap must be >= 0 (0 turns the intervals off)")
+        raise UsageError("--bootstrap must be >= 0 (0 turns the intervals off)")
     start = time.perf_counter()
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, progress=True,
                                   baselines=args.baselines, timing=args.timing, bootstrap=args.bootstrap,

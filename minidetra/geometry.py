@@ -1,4 +1,5 @@
-"""Rotated bird's-eye-view box geometry: corners, IoU, generalized IoU, NMS, per-pixel box parameters.
+"""Rotated bird's-eye-view box geometry: rotation, corners, IoU, generalized IoU, NMS, BEV cell centres and
+per-pixel box parameters. Angle wrapping lives in `minidetra.angles` (it needs no torch).
 
 DeTra's losses (paper §3.3 "Learning") and metrics compare *rotated* BEV boxes: the IoU loss of the initial
 pose header, the gIoU term of L_det and the IoU of detection AP are all rotated IoUs. This file computes them
@@ -28,17 +29,19 @@ import numpy as np
 import torch
 from torch import Tensor
 
-MIN_SIZE = 1e-4     # m; sizes are clamped to this inside IoU computations
+MIN_SIZE = 1e-4     # m; box sizes are clamped to this before a log and inside IoU computations
+LOG_SIZE_RANGE = (-6.0, 6.0)  # decoded log l, log w are clamped to this range (2.5 mm ... 403 m)
+MIN_SCALE = 0.01    # m; smallest Laplacian scale of a forecast waypoint (the pose update's sigma, L_for's clamp)
 _EPS = 1e-9         # guards areas and unions (m^2)
 _DENOM_EPS = 1e-6   # guards the edge/line intersection parameter (m)
 _HULL_TOL = 1e-5    # relative tolerance of the "is every point on the left" test of gift wrapping
 _CHUNK = 16384      # box pairs processed at once
-_LOG_SIZE_RANGE = (-6.0, 6.0)  # decoded log l, log w are clamped to this range (2.5 mm ... 403 m)
 
 
-def wrap_angle(angle):
-    """Wrap angles (radians; tensor, array or float) to (-pi, pi]."""
-    return math.pi - (math.pi - angle) % (2.0 * math.pi)
+def rotate(xy: Tensor, theta: Tensor) -> Tensor:
+    """Rotate vectors xy (..., 2) counter-clockwise by theta (...) radians (broadcasting) -> (..., 2)."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], dim=-1)
 
 
 def _check_boxes(boxes: Tensor, name: str = "boxes") -> None:
@@ -305,7 +308,7 @@ def encode_box_params(boxes: Tensor, centres: Tensor) -> Tensor:
 def decode_box_vector(params: Tensor, centres: Tensor) -> Tensor:
     """Inverse of `encode_box_params`: params (..., 6), centres (..., 2) -> boxes (..., 5).
 
-    log l and log w are clamped to [-6, 6] before exp (sizes 2.5 mm ... 403 m), so an untrained header cannot
+    log l and log w are clamped to LOG_SIZE_RANGE before exp (sizes 2.5 mm ... 403 m), so an untrained header cannot
     overflow; theta = atan2(sin, cos) (the pair need not be normalised).
     """
     if params.shape[-1] != 6:
@@ -314,7 +317,7 @@ def decode_box_vector(params: Tensor, centres: Tensor) -> Tensor:
     both_zero = (sin_t == 0) & (cos_t == 0)                                # atan2(0, 0) has no gradient
     cos_t = torch.where(both_zero, torch.ones_like(cos_t), cos_t)
     return torch.stack([centres[..., 0] + dx, centres[..., 1] + dy,
-                        torch.exp(log_l.clamp(*_LOG_SIZE_RANGE)), torch.exp(log_w.clamp(*_LOG_SIZE_RANGE)),
+                        torch.exp(log_l.clamp(*LOG_SIZE_RANGE)), torch.exp(log_w.clamp(*LOG_SIZE_RANGE)),
                         torch.atan2(sin_t, cos_t)], dim=-1)
 
 

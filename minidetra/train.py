@@ -51,6 +51,7 @@ from minidetra.config import Config, TrainConfig, get_config, to_dict
 from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.data.io import DataError
+from minidetra.errors import MinidetraError
 from minidetra.losses import total_loss
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.model.detra import DeTra
@@ -58,7 +59,7 @@ from minidetra.model.detra import DeTra
 LOG_NAME, LAST_NAME, CONFIG_NAME = "log.jsonl", "last.pt", "config.json"
 
 
-class TrainingError(RuntimeError):
+class TrainingError(MinidetraError, RuntimeError):
     """Training cannot go on (non-finite loss, unusable run folder); the message is one line."""
 
 

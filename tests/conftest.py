@@ -1,4 +1,4 @@
-"""Shared pytest setup: headless matplotlib and a deterministic torch."""
+"""Shared pytest setup: headless matplotlib."""
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
@@ -6,7 +6,3 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 import matplotlib  # noqa: E402
 
 matplotlib.use("Agg")
-
-import torch  # noqa: E402
-
-torch.use_deterministic_algorithms(False)

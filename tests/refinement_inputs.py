@@ -29,7 +29,7 @@ def random_inputs(cfg: ModelConfig, B: int = 2, N: int = 5, M: int = 9, seed: in
     R, G, C = cfg.lidar.roi_half, cfg.lidar.grid_size, cfg.lidar.channels
     sizes = [G // s for s in (4, 8, 16)]
     lidar = {"maps": [torch.randn(B, C, s, s, generator=g) for s in sizes],
-             "centroids": [bev_centroids(R, 2 * R / s, s) for s in sizes]}
+             "centroids": [bev_centroids(R, s) for s in sizes]}
     xy = (torch.rand(B, N, 2, generator=g) * 2 - 1) * 0.8 * R
     lw = torch.stack([4 + torch.rand(B, N, generator=g), 1.8 + 0.3 * torch.rand(B, N, generator=g)], -1)
     theta = (torch.rand(B, N, 1, generator=g) * 2 - 1) * 3.0

@@ -6,9 +6,10 @@ import pytest
 import torch
 from shapely.geometry import Polygon
 
+from minidetra.angles import wrap_angle
 from minidetra.geometry import (box_corners, decode_box_params, encode_box_params, pairwise_rotated_giou,
-                                pairwise_rotated_iou, pixel_centres, points_to_pixels, rotated_giou,
-                                rotated_iou, rotated_nms, wrap_angle)
+                                pairwise_rotated_iou, pixel_centres, points_to_pixels, rotate, rotated_giou,
+                                rotated_iou, rotated_nms)
 
 
 def random_boxes(n, seed, spread=3.0, dtype=torch.float64):
@@ -223,6 +224,17 @@ def test_wrap_angle():
     torch.testing.assert_close(torch.sin(wrapped), torch.sin(angles))
     torch.testing.assert_close(torch.cos(wrapped), torch.cos(angles))
     assert wrap_angle(-math.pi) == pytest.approx(math.pi)
+
+
+def test_rotate_is_a_rotation_matrix_and_broadcasts():
+    g = torch.Generator().manual_seed(0)
+    xy = torch.randn(4, 3, 2, generator=g, dtype=torch.float64)
+    theta = torch.randn(4, 1, generator=g, dtype=torch.float64)                # one angle for the 3 vectors
+    c, s = torch.cos(theta)[..., None, None], torch.sin(theta)[..., None, None]
+    matrix = torch.cat([torch.cat([c, -s], -1), torch.cat([s, c], -1)], -2)    # (4, 1, 2, 2)
+    torch.testing.assert_close(rotate(xy, theta), (matrix @ xy[..., None])[..., 0])
+    quarter = rotate(torch.tensor([1.0, 0.0]), torch.tensor(math.pi / 2))      # +x turns counter-clockwise to +y
+    torch.testing.assert_close(quarter, torch.tensor([0.0, 1.0]))
 
 
 def test_bad_shapes_raise():

@@ -229,7 +229,7 @@ def tiny_cfg() -> LidarEncoderConfig:
 
 def test_bev_centroids_follow_the_grid_convention():
     R, v = SMALL.roi_half, SMALL.voxel_size
-    c = bev_centroids(R, v, SMALL.grid_size)                     # (L * W, 2)
+    c = bev_centroids(R, SMALL.grid_size)                        # (L * W, 2)
     L = SMALL.grid_size
     for i, j in [(0, 0), (0, 5), (7, 2), (L - 1, L - 1)]:
         torch.testing.assert_close(c[i * L + j], torch.tensor([-R + (j + 0.5) * v, -R + (i + 0.5) * v]))

@@ -11,7 +11,7 @@ from minidetra.metrics import (RESULT_KEYS, average_precision, detection_ap, eva
                                predictions_from_output, traj_ap)
 from minidetra.metrics.evaluate import MetricsConfig, evaluate_split
 from minidetra.metrics.forecasting import displacement_errors, macro_average
-from minidetra.metrics.occupancy import (box_cells, gt_occupancy, headings_from_waypoints, occupancy_counts,
+from minidetra.metrics.occupancy import (backward_difference_headings, box_cells, gt_occupancy, occupancy_counts,
                                          pred_occupancy)
 from minidetra.metrics.inputs import target_arrays, prediction_arrays
 from minidetra.metrics.trajap import miss_thresholds, soft_true_positives, speed_scale, trajectory_hits
@@ -287,11 +287,11 @@ def test_pred_occupancy_combines_overlaps_as_independent_events():
     assert gt[0, 62:66, 59:69].all() and gt[0].sum() == 40
 
 
-def test_headings_from_waypoints_keep_previous_when_stationary():
+def test_backward_difference_headings_keep_previous_when_stationary():
     start = np.array([[0.0, 0.0, 0.3]])
     xy = np.zeros((1, 1, 4, 2))
     xy[0, 0, 2:] = [[0.0, 1.0], [0.0, 2.0]]                    # still, still -> moves along +y
-    np.testing.assert_allclose(headings_from_waypoints(start, xy)[0, 0], [0.3, 0.3, np.pi / 2, np.pi / 2])
+    np.testing.assert_allclose(backward_difference_headings(start, xy)[0, 0], [0.3, 0.3, np.pi / 2, np.pi / 2])
 
 
 # ------------------------------------------------------------------------------------------------ TrajAP

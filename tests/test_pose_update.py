@@ -5,9 +5,9 @@ import math
 import pytest
 import torch
 
-from minidetra.geometry import wrap_angle
+from minidetra.angles import wrap_angle
+from minidetra.geometry import rotate
 from minidetra.model import PoseUpdate, boxes_to_det, det_to_boxes, headings_from_waypoints
-from minidetra.model.attention import rotate
 from minidetra.model.pose_update import HEADING_MIN_DISP, MIN_SCALE
 from refinement_inputs import random_inputs, small_cfg
 

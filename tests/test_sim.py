@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
+from minidetra.angles import wrap_angle, wrap_angle_np, wrap_angle_np_complex
 from minidetra.config import WorldConfig
 from minidetra.data.schema import (BEHAVIOURS, BOUNDARY_CURB, BOUNDARY_DASHED, BOUNDARY_NONE, BOUNDARY_SOLID,
                                    FIXED_SIZES, SCENE_ARRAYS)
@@ -103,6 +104,17 @@ def test_angles_are_wrapped(scenes):
         for angles in (scene["boxes"][:, 4], scene["history"][..., 2], scene["futures"][..., 2],
                        scene["ego_past"][:, 2], scene["ego_future"][:, 2], scene["structures"][:, 4]):
             assert np.all(angles > -np.pi) and np.all(angles <= np.pi)
+
+
+def test_the_simulators_wrap_recipes_follow_the_rule_of_wrap_angle():
+    """The simulator keeps its own two recipes (for byte-identical scenes); both wrap as `wrap_angle` does, up to
+    rounding, and `wrap_angle_np` stays inside (-pi, pi]."""
+    theta = np.concatenate([np.linspace(-20.0, 20.0, 4001), np.pi * np.arange(-5.0, 6.0)])
+    ref = wrap_angle(theta)
+    assert np.all(ref > -np.pi) and np.all(ref <= np.pi)
+    for recipe in (wrap_angle_np, wrap_angle_np_complex):
+        assert np.abs(wrap_angle(recipe(theta) - ref)).max() < 1e-12, recipe.__name__
+    assert np.all(wrap_angle_np(theta) > -np.pi) and np.all(wrap_angle_np(theta) <= np.pi)
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -217,7 +217,7 @@ def bench_attention(preset: str = "tiny", sizes: dict | None = None, repeats: in
         R, C = lcfg.roi_half, lcfg.channels
         shapes = [grid // s for s in (4, 8, 16)]
         lidar = {"maps": [torch.randn(1, C, s, s, generator=gen) for s in shapes],
-                 "centroids": [bev_centroids(R, 2 * R / s, s) for s in shapes]}
+                 "centroids": [bev_centroids(R, s) for s in shapes]}
         M = shapes[-1] ** 2
         for N in sizes["N"]:
             Q, poses = _volume(cfg, N, gen)

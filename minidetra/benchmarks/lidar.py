@@ -1,4 +1,4 @@
-"""Benchmark of the LiDAR encoder (issue 3): parameters, time per scene and peak memory on this machine.
+"""Benchmark of the LiDAR encoder: parameters, time per scene and peak memory on this machine.
 
     python -m minidetra.benchmarks.lidar --preset tiny --batch 4
     python -m minidetra.benchmarks.lidar --preset paper --batch 1 --no-backward

@@ -1,4 +1,4 @@
-"""Timings of the whole model (SPEC §6 budgets; issue 4 and 5 acceptance figures).
+"""Timings of the whole model against the budgets of SPEC §6.
 
     python -m minidetra.benchmarks.model [--data data_tiny] [--threads 2] [--skip-paper] [--checkpoint CKPT]
 

@@ -1,4 +1,4 @@
-"""Where the time of one `tiny` training step goes (issue 10: "a faster training step").
+"""Where the time of one `tiny` training step goes.
 
     python -m minidetra bench train [--data DIR] [--threads 2] [--steps 5] [--checkpoint CKPT] [--compare REV]
 

@@ -2,17 +2,15 @@
 collate (`dataset`), rotation/mirror augmentation (`augment`), a hand-made example scene (`handmade`) and
 data-card statistics (`stats`).
 
-`SceneDataset`, `collate_scenes`, `split_lanes` and the augmentation (via `minidetra.geometry`) need torch; they
-are imported on first use (PEP 562 `__getattr__` below) so that `python -m minidetra check-data` and the
-simulator start without loading torch.
+`SceneDataset`, `collate_scenes` and `split_lanes` need torch; they are imported on first use (PEP 562
+`__getattr__` below) so that `python -m minidetra check-data` and the simulator start without loading torch.
 """
+from minidetra.data.augment import SceneAugment, augmented, reflect_scene, rotate_scene
 from minidetra.data.handmade import handmade_scene
 from minidetra.data.io import (DataError, SPLITS, check_data, load_scene, read_manifest, save_scene, scene_seed,
                                validate_scene, write_manifest)
 
-_TORCH_NAMES = {"SceneDataset": "dataset", "collate_scenes": "dataset", "split_lanes": "dataset",
-                "SceneAugment": "augment", "augmented": "augment", "reflect_scene": "augment",
-                "rotate_scene": "augment"}
+_TORCH_NAMES = {"SceneDataset": "dataset", "collate_scenes": "dataset", "split_lanes": "dataset"}
 
 __all__ = ["DataError", "SPLITS", "SceneAugment", "SceneDataset", "augmented", "check_data", "collate_scenes",
            "handmade_scene", "load_scene", "read_manifest", "reflect_scene", "rotate_scene", "save_scene",

@@ -55,9 +55,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from minidetra.angles import wrap_angle
 from minidetra.config import WorldConfig
 from minidetra.data.schema import SCENE_ARRAYS, float32_angles
-from minidetra.geometry import wrap_angle
 
 POINT_MARGIN = 0.15   # m; a point this close to a box counts as on it (LiDAR range noise std is 0.02 m)
 GROUND_Z = 0.05       # m; points at or below this height count as ground hits

@@ -40,6 +40,7 @@ import numpy as np
 
 from minidetra.config import WorldConfig, from_dict
 from minidetra.data.schema import (BEHAVIOURS, BOUNDARY_NAMES, FIXED_SIZES, FORMAT_VERSION, SCENE_ARRAYS)
+from minidetra.errors import MinidetraError
 
 MANIFEST_NAME = "manifest.json"
 SPLITS = ("train", "val", "test")
@@ -47,7 +48,7 @@ SIMULATOR = "minidetra.sim.generate_scene"
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)      # fixed member timestamp -> reproducible bytes
 
 
-class DataError(Exception):
+class DataError(MinidetraError):
     """A problem with a data file. `str(err)` is one line: "<file>: <problem>"."""
 
     def __init__(self, path: str | os.PathLike, problem: str):

@@ -27,22 +27,22 @@ import torch.nn.functional as F
 from torch import nn
 
 from minidetra.config import LidarEncoderConfig
+from minidetra.geometry import pixel_centres
 from minidetra.lidar.backbone import LidarBackbone
 from minidetra.lidar.deformable import MSDeformAttn, flatten_levels
-from minidetra.lidar.dynamic_conv import DynamicConv2d
 from minidetra.lidar.voxelize import PointNetVoxelizer
 
 STRIDES = (4, 8, 16)    # strides of the three output maps w.r.t. the voxel grid
 
 
-def bev_centroids(roi_half: float, cell_size: float, size: int) -> torch.Tensor:
-    """Centres (x, y) in metres of the cells of a (size x size) BEV map, flattened row-major: (size * size, 2).
-
-    Row i runs along y, column j along x: centroid[i * size + j] = (-R + (j + 0.5) s, -R + (i + 0.5) s).
+def bev_centroids(roi_half: float, size: int) -> torch.Tensor:
+    """The LiDAR tokens' centroids of a (size x size) BEV map over [-R, R]^2: the cell centres of
+    `minidetra.geometry.pixel_centres`, computed in float64 and rounded once to float32, flattened row-major
+    -> (size * size, 2). Row i runs along y, column j along x: centroid[i * size + j] = (-R + (j + 0.5) s,
+    -R + (i + 0.5) s) with cell size s = 2 R / size.
     """
-    centres = (-roi_half + (torch.arange(size, dtype=torch.float64) + 0.5) * cell_size).float()  # (size,)
-    y, x = torch.meshgrid(centres, centres, indexing="ij")                                # (size, size) each
-    return torch.stack([x, y], dim=-1).reshape(size * size, 2)                            # (size*size, 2)
+    centres = pixel_centres(size, size, roi_half, dtype=torch.float64).float()                # (size, size, 2)
+    return centres.reshape(size * size, 2)                                                # (size*size, 2)
 
 
 class MultiScaleFusion(nn.Module):
@@ -107,19 +107,13 @@ class LidarEncoder(nn.Module):
         self.fusion = MultiScaleFusion(cfg.channels, cfg.deform_heads, cfg.deform_points, len(STRIDES),
                                        cfg.fusion_ffn_mult, cfg.dropout)
         for s in STRIDES:
-            cents = bev_centroids(cfg.roi_half, cfg.voxel_size * s, cfg.grid_size // s)
+            cents = bev_centroids(cfg.roi_half, cfg.grid_size // s)
             self.register_buffer(f"centroids_{s}", cents, persistent=False)               # (L/s * W/s, 2)
 
     @property
     def centroids(self) -> list[torch.Tensor]:
         """[c4, c8, c16]: (L/s * W/s, 2) cell centres (x, y) in metres."""
         return [getattr(self, f"centroids_{s}") for s in STRIDES]
-
-    def set_dynamic_temperature(self, temperature: float) -> None:
-        """Set tau of every dynamic convolution (for annealing it during training, as Chen et al. do)."""
-        for module in self.modules():
-            if isinstance(module, DynamicConv2d):
-                module.temperature = float(temperature)
 
     def forward(self, points: torch.Tensor, points_valid: torch.Tensor) -> dict[str, list[torch.Tensor]]:
         bev = self.voxelizer(points, points_valid)                     # (B, C, L, W)

@@ -25,12 +25,12 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from minidetra.config import Config
-from minidetra.geometry import rotated_iou
+from minidetra.geometry import MIN_SCALE, rotated_iou
 from minidetra.losses.detection import flatten_matches
 
 
 def laplace_nll(mu: Tensor, scale: Tensor, target: Tensor, valid: Tensor | None = None,
-                min_scale: float = 0.01, reduction: str = "mean") -> Tensor:
+                min_scale: float = MIN_SCALE, reduction: str = "mean") -> Tensor:
     """Negative log-likelihood of an axis-wise Laplacian, summed over the last (x, y) axis.
 
     mu, scale, target: (..., 2) in metres (scale > 0; clamped to >= min_scale). valid: (...) bool or None.

@@ -24,8 +24,8 @@ Rasterisation is vectorised: each box only tests the cell centres of a square wi
 Differences from the paper: the paper rasterises on the LiDAR grid (0.1 m cells over 80 m). We use 0.4 m cells
 over the toy world's RoI, [-25.6, 25.6]^2 m (a 128 x 128 grid, the `tiny` BEV grid), because the toy world's
 targets live in that RoI and 0.4 m is well below a car's width (`MetricsConfig.occ_cell`, `roi_half`). When a
-forecast has no headings (only x, y), they come from finite differences of the waypoints, keeping the previous
-heading below 0.1 m of displacement (the t = 0 heading is the detected box's).
+forecast has no headings (only x, y), they come from backward differences of the waypoints, keeping the previous
+heading below 0.1 m of displacement (the t = 0 heading is the detected box's; `backward_difference_headings`).
 """
 from __future__ import annotations
 
@@ -79,8 +79,13 @@ def box_cells(boxes: np.ndarray, roi_half: float, cell: float) -> tuple[np.ndarr
     return np.concatenate(out_box), np.concatenate(out_cell)
 
 
-def headings_from_waypoints(start: np.ndarray, xy: np.ndarray, min_step: float = 0.1) -> np.ndarray:
-    """Headings of waypoints from finite differences, keeping the previous heading when barely moving.
+def backward_difference_headings(start: np.ndarray, xy: np.ndarray, min_step: float = 0.1) -> np.ndarray:
+    """Headings of waypoints from backward differences, keeping the previous heading when barely moving.
+
+    The heading at step t is that of the displacement from the last position where the object moved (the start
+    before its first move); a step that moves no more than `min_step` keeps the previous heading. (The pose
+    update's `minidetra.model.pose_update.headings_from_waypoints` follows another rule: central differences,
+    0.25 m.)
 
     Args:
         start: (N, 3) pose (x, y, theta) at t = 0. xy: (N, F, Tf, 2) future waypoints. min_step: metres.
@@ -121,7 +126,7 @@ def pred_occupancy(pred: dict, roi_half: float, cell: float, tf: int | None = No
     if traj.shape[-1] >= 3:
         heading = traj[..., 2]                                                      # (N, F, Tf)
     else:
-        heading = headings_from_waypoints(det[:, [0, 1, 4]], traj[..., :2])
+        heading = backward_difference_headings(det[:, [0, 1, 4]], traj[..., :2])
     dims = np.broadcast_to(det[:, None, None, 2:4], (n, f, tf_pred, 2))
     boxes = np.concatenate([traj[..., :2], dims, heading[..., None]], axis=-1).reshape(-1, 5)  # (N*F*Tf, 5)
     prob = np.broadcast_to((pred["scores"][:, None] * pred["mode_probs"])[..., None], (n, f, tf_pred)).reshape(-1)

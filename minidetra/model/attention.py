@@ -35,13 +35,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from minidetra.geometry import rotate
+
 RELATIVE_SCALE = 10.0  # metres: relative offsets are divided by this before a positional-encoding MLP
-
-
-def rotate(xy: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-    """Rotate vectors xy (..., 2) counter-clockwise by theta (...) radians (broadcasting)."""
-    c, s = torch.cos(theta), torch.sin(theta)
-    return torch.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], dim=-1)
 
 
 def relative_pose_features(frame: torch.Tensor, xy: torch.Tensor, theta: torch.Tensor | None,

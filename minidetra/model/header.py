@@ -36,7 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from minidetra.config import ModelConfig
-from minidetra.geometry import decode_box_params, rotated_nms
+from minidetra.geometry import decode_box_params, pixel_centres, rotated_nms
 
 GRID_BOX_SIZE = (4.5, 2.0)   # (length, width) in metres of the grid ablation's boxes and of the initial box bias
 SCORE_PRIOR = 0.01           # initial heatmap probability (RetinaNet's prior for focal loss)
@@ -145,14 +145,14 @@ def grid_proposals(batch_size: int, num_queries: int, roi_half: float,
                    device: torch.device | str | None = None) -> dict[str, Tensor]:
     """The grid ablation's P^(0): a g x g grid of boxes over [-R, R]^2, g = floor(sqrt(N)).
 
-    Box (r, c) sits at the centre of grid cell (r, c): x = -R + (c + 0.5) 2R / g, y = -R + (r + 0.5) 2R / g,
-    heading 0, size `GRID_BOX_SIZE`. Returns the same keys as `select_proposals`; queries g^2 .. N-1 are invalid.
+    Box (r, c) sits at the centre of grid cell (r, c) (`pixel_centres`): x = -R + (c + 0.5) 2R / g,
+    y = -R + (r + 0.5) 2R / g, heading 0, size `GRID_BOX_SIZE`. Returns the same keys as `select_proposals`;
+    queries g^2 .. N-1 are invalid.
     """
     g = math.isqrt(num_queries)
-    centres = -roi_half + (torch.arange(g, dtype=torch.float32, device=device) + 0.5) * (2.0 * roi_half / g)
-    gy, gx = torch.meshgrid(centres, centres, indexing="ij")                       # (g, g) each, rows along y
+    centres = pixel_centres(g, g, roi_half, device=device)                         # (g, g, 2), rows along y
     grid = torch.zeros(num_queries, 5, device=device)
-    grid[: g * g, 0], grid[: g * g, 1] = gx.flatten(), gy.flatten()
+    grid[: g * g, :2] = centres.reshape(g * g, 2)
     grid[: g * g, 2], grid[: g * g, 3] = GRID_BOX_SIZE
     valid = torch.zeros(num_queries, dtype=torch.bool, device=device)
     valid[: g * g] = True

@@ -34,8 +34,9 @@ import torch
 from torch import nn
 
 from minidetra.config import ModelConfig
+from minidetra.geometry import rotate
 from minidetra.lidar.deformable import ms_deform_sample
-from minidetra.model.attention import AttentionResidual, rotate
+from minidetra.model.attention import AttentionResidual
 from minidetra.model.map_attention import RelativeCrossAttention
 
 LEVELS = 3            # the LiDAR encoder's maps at L/4, L/8, L/16

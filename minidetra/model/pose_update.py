@@ -37,15 +37,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from minidetra.angles import wrap_angle
 from minidetra.config import ModelConfig
-from minidetra.geometry import wrap_angle
-from minidetra.model.attention import rotate
+from minidetra.geometry import LOG_SIZE_RANGE, MIN_SCALE, MIN_SIZE, rotate
 from minidetra.model.queries import query_volume_dims
 
-MIN_SCALE = 0.01          # metres: smallest Laplacian scale
 SPEED_SCALE = 10.0        # m/s: a unit waypoint residual at time t moves SPEED_SCALE * t metres
 HEADING_MIN_DISP = 0.25   # metres per 0.5 s step: below this the previous heading is kept
-LOG_SIZE_RANGE = (-6.0, 6.0)  # decoded log l, log w are clamped to this range (as in minidetra.geometry)
 
 
 def boxes_to_det(boxes: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
@@ -54,7 +52,7 @@ def boxes_to_det(boxes: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
     if boxes.shape[-1] != 5 or logits.shape != boxes.shape[:-1]:
         raise ValueError(f"boxes_to_det: expected boxes (..., 5) and logits (...), got "
                          f"{tuple(boxes.shape)} and {tuple(logits.shape)}")
-    sizes = boxes[..., 2:4].clamp(min=1e-4).log()                                  # (B, N, 2)
+    sizes = boxes[..., 2:4].clamp(min=MIN_SIZE).log()                              # (B, N, 2)
     return torch.cat([boxes[..., :2], sizes, boxes[..., 4:5], logits[..., None]], dim=-1)  # (B, N, 6)
 
 
@@ -67,7 +65,10 @@ def det_to_boxes(det: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def headings_from_waypoints(xy0: torch.Tensor, theta0: torch.Tensor, waypoints: torch.Tensor,
                             min_disp: float = HEADING_MIN_DISP) -> torch.Tensor:
-    """Headings of future waypoints from finite differences, stable for stationary objects.
+    """Headings of future waypoints from central differences, stable for stationary objects.
+
+    (Not the rule of `minidetra.metrics.occupancy.backward_difference_headings`, which OccAP uses for forecasts
+    without headings: backward differences from the last moving waypoint, 0.1 m.)
 
     The path is p_0 = xy0, p_1..p_Tf = waypoints. Step s uses the central difference (p_{s+1} - p_{s-1}) / 2
     (exact for a circle driven at constant speed), the last step the backward difference p_Tf - p_{Tf-1}.

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from minidetra.angles import wrap_angle_np_complex
 from minidetra.data.schema import BOUNDARY_CURB, BOUNDARY_DASHED, BOUNDARY_NONE, BOUNDARY_SOLID
 
 LAYOUTS = ("four_way", "t_junction", "straight", "curved")
@@ -86,7 +87,7 @@ def bezier(p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, samples: int = 
     this tends to chord / 3 (a straight line travelled at uniform speed).
     """
     chord = float(np.linalg.norm(p3 - p0))
-    delta = abs(float(np.angle(np.exp(1j * (h3 - h0)))))
+    delta = abs(float(wrap_angle_np_complex(h3 - h0)))
     k = chord / 3.0 if delta < 1e-3 else 4.0 / 3.0 * np.tan(delta / 4) * chord / (2 * np.sin(delta / 2))
     p1 = p0 + k * np.array([np.cos(h0), np.sin(h0)])
     p2 = p3 - k * np.array([np.cos(h3), np.sin(h3)])
@@ -250,7 +251,7 @@ def _junction(rng: np.random.Generator, world_half: float, n_arms: int) -> RoadN
         for b in range(n_arms):
             if a == b:
                 continue
-            rel = float(np.angle(np.exp(1j * (angles[b] - (angles[a] + np.pi)))))
+            rel = float(wrap_angle_np_complex(angles[b] - (angles[a] + np.pi)))
             kind = "straight" if abs(rel) < np.deg2rad(30) else ("left" if rel > 0 else "right")
             ins, outs = inbound[a], outbound[b]
             if kind == "straight":

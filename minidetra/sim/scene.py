@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minidetra.angles import wrap_angle_np
 from minidetra.config import WorldConfig
 from minidetra.data.schema import BEHAVIOURS, FORMAT_VERSION, float32_angles
 from minidetra.sim.lidar import lidar_sweep
@@ -96,12 +97,6 @@ def simulate_world(seed: int, cfg: WorldConfig = WorldConfig(), route_seed: int 
 # ------------------------------------------------------------------------------------------------------------
 # Frames
 # ------------------------------------------------------------------------------------------------------------
-def wrap_angle(theta: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi]."""
-    wrapped = np.mod(theta + np.pi, 2 * np.pi) - np.pi                 # [-pi, pi)
-    return np.where(wrapped <= -np.pi, wrapped + 2 * np.pi, wrapped)
-
-
 def to_frame(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """Poses (..., 3) or points (..., 2) given in the world, expressed in the frame with world pose `frame`."""
     c, s = np.cos(frame[2]), np.sin(frame[2])
@@ -109,12 +104,12 @@ def to_frame(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
     xy = np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
     if pose.shape[-1] == 2:
         return xy
-    return np.concatenate([xy, wrap_angle(pose[..., 2:3] - frame[2]), pose[..., 3:]], axis=-1)
+    return np.concatenate([xy, wrap_angle_np(pose[..., 2:3] - frame[2]), pose[..., 3:]], axis=-1)
 
 
 def _angles32(a: np.ndarray) -> np.ndarray:
     """float32 angles that still satisfy -pi < a <= pi after the cast."""
-    return float32_angles(wrap_angle(a))
+    return float32_angles(wrap_angle_np(a))
 
 
 def _pose32(pose: np.ndarray) -> np.ndarray:
@@ -176,7 +171,7 @@ def _map_arrays(net: RoadNetwork, ego: np.ndarray, cfg: WorldConfig) -> dict[str
     structures = net.structures.copy()
     if len(structures):
         structures[:, :3] = np.concatenate([to_frame(structures[:, :2], ego), structures[:, 2:3]], axis=1)
-        structures[:, 4] = wrap_angle(structures[:, 4] - ego[2])
+        structures[:, 4] = wrap_angle_np(structures[:, 4] - ego[2])
         structures = structures[np.all(np.abs(structures[:, :2]) <= cfg.map_half, axis=1)]
     structures = structures.astype(np.float32)
     structures[:, 4] = _angles32(structures[:, 4])

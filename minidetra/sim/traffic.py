@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from minidetra.angles import wrap_angle_np_complex
 from minidetra.sim.roads import PARKING_STRIP, RoadNetwork, arc_length, boxes_overlap, vertex_headings
 
 # IDM parameters shared by all drivers (per-driver: desired-speed factor, time headway, max acceleration).
@@ -166,7 +167,7 @@ class LaneTable:
         x = np.interp(key, self.key, self.xy[:, 0])
         y = np.interp(key, self.key, self.xy[:, 1])
         h = np.interp(key, self.key, self.heading)
-        return np.stack([x, y, np.angle(np.exp(1j * h))], axis=1)
+        return np.stack([x, y, wrap_angle_np_complex(h)], axis=1)
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -285,7 +286,7 @@ def spawn_traffic(rng: np.random.Generator, net: RoadNetwork, table: LaneTable, 
             box = np.array([xy[0], xy[1], pl[i], pw[i], theta])
             if np.linalg.norm(xy - ego_t0) < spawn_radius and _fits(box, boxes):
                 boxes.append(box)
-                parked_pose.append([xy[0], xy[1], np.angle(np.exp(1j * theta))])
+                parked_pose.append([xy[0], xy[1], wrap_angle_np_complex(theta)])
                 parked_keep.append(i)
                 break
     assert PARKING_STRIP > 0.3 + pw.max(initial=0.0)      # parked cars stay inside the strip
