@@ -1,14 +1,19 @@
 """Component ablations of DeTra at toy scale (paper §4 "Ablation studies", Table 4).
 
     python -m minidetra ablate --out DIR [--steps N] [--jobs 2] [--variants full no_refine ...] [--data DIR]
-                               [--val-data DIR] [--split val] [--seeds 0 1 2]
+                               [--val-data DIR] [--split val] [--seeds 0 1 2] [--variant-seeds K]
 
 Every variant is the `tiny` preset with one switch of `ModelConfig` changed (the table below), trained with the
-*same* budget (steps, batch, learning rate) and the *same* seed by `minidetra.train.train`, then evaluated on the
-val split by `minidetra.evaluate.evaluate_checkpoint`. DIR/<variant>/ keeps each run's log and ``eval.json``
-(the weights are deleted after evaluation unless ``--keep-weights``); DIR/results.json and DIR/results.md hold
-the table: the final block's metrics, plus -- because a short run may never reach the 80 % recall at which the
-forecasting metrics are defined -- the forecasting metrics at 50 % recall and the loss terms on val. A variant whose ``eval.json`` exists is not trained again, so an interrupted run can be restarted.
+*same* budget (steps, batch, learning rate) and seeds by `minidetra.train.train`, then evaluated on a split by
+`evaluate_variant`. The full model is trained once per seed, the other variants with the first K seeds: the
+spread of the full model's seeds is the noise floor, and the table gives every variant's mean ± half its range
+over seeds and marks the differences larger than the noise. DIR/<variant>/seed<S>/ keeps each run's log and
+``eval.json`` (the weights are deleted after evaluation unless ``--keep-weights``); DIR/results.json and
+DIR/results.md hold the tables: the final block's metrics, plus -- because a short run may never reach the 80 %
+recall at which the forecasting metrics are defined -- the forecasting metrics at 50 % recall and the loss terms
+on the split. Rerunning the same command reuses every finished run (same job: variant, seed, steps, data,
+split, config) and resumes a half-finished one from its last checkpoint (every CKPT_EVERY steps), so a long
+ablation can be spread over several sittings.
 
 Variants (paper row in brackets):
 
@@ -24,15 +29,16 @@ Variants (paper row in brackets):
     no_object_attn    no object self-attention                               [V10]
     one_block         B = 1 refinement block instead of 3                    [supplementary]
 
-Differences from the paper: a few hundred steps on data_tiny instead of full training on AV2, so each variant
-is far from converged and differences of a point or two are within the run-to-run noise of one seed; the
-paper's "learned offsets" initialisation (V2) is not built.
+Differences from the paper: one or two thousand steps on toy scenes instead of full training on AV2, so each
+variant is far from converged and only differences beyond the seed-to-seed noise mean anything; the paper's
+"learned offsets" initialisation (V2) is not built.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -59,6 +65,7 @@ VARIANTS: dict[str, tuple[dict[str, Any], str, str]] = {
 DEFAULT_VARIANTS = ("full", "grid_init", "no_refine", "no_lidar_attn", "global_lidar_attn", "no_map_attn",
                     "no_time_attn", "no_mode_attn", "no_object_attn", "one_block")
 DEFAULT_STEPS = 200
+CKPT_EVERY = 250          # steps between a variant's checkpoints: an interrupted ablation resumes from the last one
 RELAXED_RECALL = 0.5      # a second forecasting operating point, for short runs that never reach 80 % recall
 TABLE_KEYS = ("ap@0.3", "ap@0.5", "ap@0.7", "occ_ap", "traj_ap", "mr@1", "mr@6", "ade@1", "ade@6", "fde@1",
               "fde@6", "bfde@6")
@@ -71,7 +78,7 @@ def variant_config(name: str, steps: int, base: Config | None = None, seed: int 
         raise ValueError(f"unknown ablation variant {name!r}; choose from {sorted(VARIANTS)}")
     cfg = get_config("tiny") if base is None else base
     changes = VARIANTS[name][0]
-    train = dataclasses.replace(cfg.train, steps=steps, log_every=10, ckpt_every=steps,
+    train = dataclasses.replace(cfg.train, steps=steps, log_every=10, ckpt_every=min(steps, CKPT_EVERY),
                                 seed=cfg.train.seed if seed is None else seed)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **changes), train=train)
 
@@ -133,56 +140,89 @@ def run_variant(job: tuple) -> dict:
     key = {"name": name, "seed": seed, "steps": steps, "data": str(data), "val_data": str(val_data),
            "split": split, "config": to_dict(cfg)}
     run = Path(out) / name / f"seed{seed}"
-    done = run / "eval.json"
+    done, started = run / "eval.json", run / "job.json"
     if done.is_file():
         row = json.loads(done.read_text())
         if row.get("job") == key:
             return row
-    if run.exists():                                     # half-finished or made for another job: start again
+    # a run of this very job that stopped half-way (Ctrl-C, end of a session) continues from its last checkpoint
+    resume = started.is_file() and json.loads(started.read_text()) == key and (run / "last.pt").is_file()
+    if run.exists() and not resume:                      # made for another job: start again
         for f in run.iterdir():
             if f.is_file():
                 f.unlink()
     run.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    records = train(cfg, run, data, progress=False)
-    train_s = time.perf_counter() - start
+    if not resume:
+        started.write_text(json.dumps(key, indent=2) + "\n")
+    train(cfg, run, data, resume=resume, progress=False)
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     results = evaluate_variant(run / "last.pt", val_data, split)
     row = {"name": name, "seed": seed, "paper_row": VARIANTS[name][1], "description": VARIANTS[name][2],
            "changes": VARIANTS[name][0], "params": count_parameters(DeTra(cfg.model))["total"],
-           "steps": steps, "train_s": round(train_s, 1), "threads": threads,
-           "final_loss": records[-1]["total"] if records else None,
+           "steps": steps, "train_s": round(logged_seconds(log), 1), "threads": threads, "resumed": resume,
+           "final_loss": log[-1]["total"] if log else None,
            **results, "job": key}
     if not keep_weights:
         for f in run.glob("*.pt"):
             f.unlink()
-    done.write_text(json.dumps(row, indent=2) + "\n")
+    _write_atomic(done, json.dumps(row, indent=2) + "\n")
     return row
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def logged_seconds(log: list[dict]) -> float:
+    """Training time of a run from its log records: `elapsed_s` restarts at 0 when a run is resumed, so the time
+    is the sum of the last `elapsed_s` of every stretch (steps after a stretch's last logged one are not counted)."""
+    total, prev = 0.0, 0.0
+    for rec in log:
+        if rec["elapsed_s"] < prev:                      # a resumed stretch begins
+            total += prev
+        prev = rec["elapsed_s"]
+    return total + prev
 
 
 def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequence[str] = DEFAULT_VARIANTS,
                   jobs: int = 2, data: str | Path = "data_tiny", keep_weights: bool = False,
-                  val_data: str | Path = "data_tiny", seeds: Sequence[int] = (0,), split: str = "val") -> dict:
-    """Train `variants` (each with every seed of `seeds`) on data/train and evaluate them on val_data/split (in
-    `jobs` processes of one thread each); write results.json (a row per variant and seed) and results.md."""
+                  val_data: str | Path = "data_tiny", seeds: Sequence[int] = (0,), split: str = "val",
+                  variant_seeds: int | None = None) -> dict:
+    """Train `variants` on data/train and evaluate them on val_data/split (in `jobs` processes of one thread
+    each); write results.json (a row per variant and seed) and results.md.
+
+    The full model is trained once per seed of `seeds` (its spread is the noise floor); every other variant with
+    the first `variant_seeds` of them (default: all). The full model's seeds run first, then the variants seed by
+    seed, so that an ablation stopped half-way (and rerun: finished runs are reused, a half-done one resumes)
+    has its noise floor first and then a whole table per seed.
+    """
     for name in variants:
         variant_config(name, steps)                      # fail early on an unknown name
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     threads = 1 if jobs > 1 else 2
+    k = len(seeds) if variant_seeds is None else variant_seeds
+    if not 1 <= k <= len(seeds):
+        raise ValueError(f"variant_seeds must be between 1 and the {len(seeds)} seeds given, got {variant_seeds}")
+    order = [("full", seed) for seed in seeds if "full" in variants]
+    order += [(name, seed) for seed in seeds[:k] for name in variants if name != "full"]
     work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights, seed, split)
-            for name in variants for seed in seeds]
+            for name, seed in order]
     start = time.perf_counter()
+    def report(row: dict) -> dict:
+        print(f"  {row['name']} seed {row['seed']}: AP@0.5 {row['final']['ap@0.5']}, trained in "
+              f"{row['train_s']} s", flush=True)
+        return row
+
     if jobs == 1:
-        rows = [run_variant(job) for job in work]
+        rows = [report(run_variant(job)) for job in work]
     else:
         import multiprocessing
         with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            rows = []
-            for row in pool.imap(run_variant, work):     # imap keeps the order of the variants
-                rows.append(row)
-                print(f"  {row['name']} seed {row['seed']}: AP@0.5 {row['final']['ap@0.5']}, trained in "
-                      f"{row['train_s']} s", flush=True)
-    results = {"steps": steps, "seed": seeds[0], "seeds": list(seeds), "data": str(data),
+            rows = [report(row) for row in pool.imap(run_variant, work)]     # imap keeps the order of the work
+    results = {"steps": steps, "seed": seeds[0], "seeds": list(seeds), "variant_seeds": k, "data": str(data),
                "val_data": str(val_data), "split": split,
                "batch_size": get_config("tiny").train.batch_size, "jobs": jobs,
                "wall_s": round(time.perf_counter() - start, 1),
@@ -191,10 +231,11 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
                           + ("" if str(val_data) == "data_tiny" else f" --val-data {val_data}")
                           + ("" if tuple(variants) == DEFAULT_VARIANTS else " --variants " + " ".join(variants))
                           + ("" if tuple(seeds) == (0,) else " --seeds " + " ".join(map(str, seeds)))
+                          + ("" if variant_seeds is None else f" --variant-seeds {variant_seeds}")
                           + ("" if split == "val" else f" --split {split}"),
-               "variants": rows}
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    (out / "results.md").write_text(format_markdown(results))
+               "variants": rows, "summary": summarize(rows)}
+    _write_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
+    _write_atomic(out / "results.md", format_markdown(results))
     return results
 
 
@@ -209,28 +250,90 @@ def _label(row: dict, results: dict) -> str:
     return f"{row['name']} (seed {row['seed']})" if len(results.get("seeds", [0])) > 1 else row["name"]
 
 
+def summarize(rows: Sequence[dict], section: str = "final") -> dict[str, dict]:
+    """Mean and spread over seeds of every variant's metrics in `section` ("final" or "relaxed").
+
+    Returns {variant: {"seeds": [...], "paper_row": str, key: {"mean", "half_range", "values"} or None}} in the
+    order the variants first appear; a key is None when any seed has no value (e.g. recall never reached 80 %).
+    The spread is half the range over the seeds (for 2 seeds: each seed's distance from the mean).
+    """
+    out: dict[str, dict] = {}
+    for row in rows:
+        entry = out.setdefault(row["name"], {"seeds": [], "paper_row": row.get("paper_row", ""), "values": {}})
+        entry["seeds"].append(row["seed"])
+        for key, value in row[section].items():
+            entry["values"].setdefault(key, []).append(value)
+    for entry in out.values():
+        for key, values in entry.pop("values").items():
+            if any(v is None for v in values) or key == "recall":
+                entry[key] = None
+                continue
+            entry[key] = {"mean": sum(values) / len(values), "half_range": (max(values) - min(values)) / 2,
+                          "values": values}
+    return out
+
+
+def resolved(a: dict | None, b: dict | None) -> bool:
+    """Whether two summarized metrics differ by more than their seed-to-seed noise: their ranges over the seeds
+    do not overlap (each needs at least 2 seeds; one seed says nothing about noise)."""
+    if a is None or b is None or len(a["values"]) < 2 or len(b["values"]) < 2:
+        return False
+    return min(a["values"]) > max(b["values"]) or min(b["values"]) > max(a["values"])
+
+
+def _spread_cell(key: str, stat: dict | None) -> str:
+    if stat is None:
+        return "n/a"
+    scale, digits = (100, 1) if key.startswith(("ap", "occ", "traj", "mr")) else (1, 2)
+    mean = f"{scale * stat['mean']:.{digits}f}"
+    return mean if len(stat["values"]) < 2 else f"{mean} ± {scale * stat['half_range']:.{digits}f}"
+
+
+def _mark(key: str, stat: dict | None, full: dict | None, name: str) -> str:
+    """The cell of a variant, with * where it differs from the full model by more than the noise."""
+    cell = _spread_cell(key, stat)
+    return cell + " *" if name != "full" and resolved(stat, full) else cell
+
+
+TABLE_ORDER = ("occ_ap", "traj_ap", "ap@0.3", "ap@0.5", "ap@0.7", "mr@1", "mr@6", "ade@1", "ade@6", "fde@1",
+               "fde@6", "bfde@6")
+
+
 def format_markdown(results: dict) -> str:
-    """One markdown table: a row per variant, the final block's metrics (AP, MR in %; distances in metres)."""
+    """Markdown tables of the final block's metrics (AP, MR in %; distances in metres): with one seed a row per
+    variant; with several, a row per variant with mean ± half the range over its seeds, * marking a variant whose
+    range does not overlap the full model's, then a row per run."""
     head = ["variant", "paper", "OccAP", "TrajAP", "AP@0.3", "AP@0.5", "AP@0.7", "MR K=1", "MR K=6", "ADE K=1",
             "ADE K=6", "FDE K=1", "FDE K=6", "bFDE K=6"]
-    order = ("occ_ap", "traj_ap", "ap@0.3", "ap@0.5", "ap@0.7", "mr@1", "mr@6", "ade@1", "ade@6", "fde@1",
-             "fde@6", "bfde@6")
-    lines = [f"Ablations of tiny DeTra: {results['steps']} steps of batch {results['batch_size']}, seed "
-             f"{results['seed']}, trained on {results['data']}/train, evaluated on "
+    seeds = results.get("seeds", [results["seed"]])
+    lines = [f"Ablations of tiny DeTra: {results['steps']} steps of batch {results['batch_size']}, seeds "
+             f"{', '.join(map(str, seeds))}, trained on {results['data']}/train, evaluated on "
              f"{results.get('val_data', results['data'])}/{results['split']} "
-             f"(final block). `n/a`: recall never reaches 80 %.", "",
-             f"Command: `{results['command']}` ({results['wall_s'] / 60:.0f} min)", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for row in results["variants"]:
-        cells = [_label(row, results), row["paper_row"]] + [_cell(k, row["final"][k]) for k in order]
+             f"(final block). `n/a`: recall never reaches 80 % (in at least one seed).", "",
+             f"Command: `{results['command']}` ({results['wall_s'] / 60:.0f} min)", ""]
+    rows = results["variants"]
+    if len(seeds) > 1:
+        summary = summarize(rows)
+        full = summary.get("full", {})
+        lines += [f"Mean ± half the range over each variant's seeds (the full model's range is the noise floor); "
+                  f"`*`: the variant's range over its seeds and the full model's do not overlap.", "",
+                  "| " + " | ".join(head[:2] + ["seeds"] + head[2:]) + " |", "|" + "---|" * (len(head) + 1)]
+        for name, entry in summary.items():
+            cells = [name, entry["paper_row"], str(len(entry["seeds"]))]
+            cells += [_mark(k, entry[k], full.get(k), name) for k in TABLE_ORDER]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines += ["", "Every run:", ""]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in rows:
+        cells = [_label(row, results), row["paper_row"]] + [_cell(k, row["final"][k]) for k in TABLE_ORDER]
         lines.append("| " + " | ".join(cells) + " |")
-    recall = results["variants"][0]["relaxed"]["recall"] if results["variants"] else RELAXED_RECALL
+    recall = rows[0]["relaxed"]["recall"] if rows else RELAXED_RECALL
     lines += ["", f"Forecasting of the final block at {100 * recall:.0f} % recall (a looser operating point than the "
-              f"paper's 80 %, so that short runs can be compared), and the loss terms on val (header L_init, final "
-              f"block L_det and L_for; lower is better):", "",
-              "| variant | MR K=6 | ADE K=1 | ADE K=6 | FDE K=6 | val L_init | val L_det | val L_for |",
+              f"paper's 80 %, so that short runs can be compared), and the loss terms on the evaluation split "
+              f"(header L_init, final block L_det and L_for; lower is better):", "",
+              "| variant | MR K=6 | ADE K=1 | ADE K=6 | FDE K=6 | L_init | L_det | L_for |",
               "|---|---|---|---|---|---|---|---|"]
-    for row in results["variants"]:
+    for row in rows:
         rel, loss = row["relaxed"], row["val_loss"]
         cells = [_label(row, results)] + [_cell(k, rel[k]) for k in ("mr@6", "ade@1", "ade@6", "fde@6")] + \
                 [f"{loss[k]:.3f}" for k in ("init", "det", "for")]
@@ -245,12 +348,15 @@ def run_ablate(args: argparse.Namespace) -> int:
     if args.steps < 1 or args.jobs < 1:
         print("error: --steps and --jobs must be >= 1", file=sys.stderr)
         return 1
+    if args.variant_seeds is not None and not 1 <= args.variant_seeds <= len(args.seeds):
+        print(f"error: --variant-seeds must be between 1 and the {len(args.seeds)} seeds of --seeds", file=sys.stderr)
+        return 1
     unknown = [v for v in args.variants if v not in VARIANTS]
     if unknown:
         print(f"error: unknown variants {unknown}; choose from {sorted(VARIANTS)}", file=sys.stderr)
         return 1
     results = run_ablations(args.out, args.steps, args.variants, args.jobs, args.data, args.keep_weights,
-                            args.val_data, args.seeds, args.split)
+                            args.val_data, args.seeds, args.split, args.variant_seeds)
     print((args.out / "results.md").read_text())
     print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} in {results['wall_s'] / 60:.1f} min")
     return 0
@@ -273,5 +379,7 @@ def add_ablate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="S",
                    help="training seeds: every variant is trained once per seed (default 0); their spread is "
                         "the noise floor of the table")
+    p.add_argument("--variant-seeds", type=int, default=None, metavar="K",
+                   help="train the variants other than full with the first K seeds only (default: all seeds)")
     p.add_argument("--split", default="val", help="split of --val-data that evaluates the variants (default val)")
     p.set_defaults(func=run_ablate)

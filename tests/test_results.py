@@ -374,9 +374,10 @@ def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
 
     trained = []
 
-    def fake_train(cfg, run, data, progress=False):
+    def fake_train(cfg, run, data, resume=False, progress=False):
         trained.append((cfg.train.steps, cfg.train.seed))
         (Path(run) / "last.pt").write_bytes(b"weights")
+        (Path(run) / "log.jsonl").write_text(json.dumps({"elapsed_s": 2.0, "total": 1.0}) + "\n")
         return [{"total": 1.0}]
 
     monkeypatch.setattr(train_module, "train", fake_train)
@@ -389,3 +390,84 @@ def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
     assert trained == [(5, 0), (7, 0), (5, 1)]
     assert json.loads((tmp_path / "full" / "seed0" / "eval.json").read_text())["steps"] == 7
     assert not list(tmp_path.glob("full/seed*/*.pt"))                             # weights removed by default
+
+
+def test_an_interrupted_ablation_run_resumes_exactly(tmp_path, monkeypatch):
+    """A variant run stopped half-way (Ctrl-C, the end of a session) continues from its last checkpoint when the
+    same job is run again, and logs the losses of an uninterrupted run; a run of another job starts afresh."""
+    import minidetra.ablations as ablations
+    import minidetra.train as train_module
+
+    real_train, calls = train_module.train, []
+
+    def stop_once(cfg, run, data, resume=False, progress=False):
+        calls.append(resume)
+        if len(calls) == 1:                              # the first call is interrupted after 2 of 4 steps
+            real_train(cfg, run, data, resume=resume, stop_after=2, progress=False)
+            raise train_module.TrainingInterrupted("interrupted at step 2")
+        return real_train(cfg, run, data, resume=resume, progress=False)
+
+    monkeypatch.setattr(train_module, "train", stop_once)
+    monkeypatch.setattr(ablations, "evaluate_variant", lambda ckpt, data, split: {"final": {"ap@0.5": 0.5}})
+    job = lambda out: ("one_block", 4, str(out), "data_tiny", "data_tiny", 2, False, 0, "val")
+    with pytest.raises(train_module.TrainingInterrupted):
+        ablations.run_variant(job(tmp_path / "a"))
+    assert (tmp_path / "a" / "one_block" / "seed0" / "last.pt").is_file()
+    row = ablations.run_variant(job(tmp_path / "a"))
+    assert calls == [False, True] and row["resumed"] is True
+    monkeypatch.setattr(train_module, "train", real_train)
+    whole = ablations.run_variant(job(tmp_path / "b"))                            # uninterrupted
+    logs = [[json.loads(line) for line in (tmp_path / d / "one_block" / "seed0" / "log.jsonl").read_text().splitlines()]
+            for d in ("a", "b")]
+    assert [r["step"] for r in logs[0]] == [2, 4] and [r["step"] for r in logs[1]] == [4]   # log at the end
+    assert logs[0][-1]["total"] == logs[1][-1]["total"]
+    assert row["final_loss"] == whole["final_loss"] and whole["resumed"] is False
+    assert ablations.logged_seconds([{"elapsed_s": 1.0}, {"elapsed_s": 3.0}, {"elapsed_s": 0.5},
+                                     {"elapsed_s": 2.0}]) == 5.0
+
+
+def test_ablation_order_runs_the_noise_floor_first(tmp_path, monkeypatch):
+    """The full model's seeds first, then the other variants seed by seed, each with the first K seeds."""
+    import minidetra.ablations as ablations
+
+    order = []
+
+    def fake_run(job):
+        order.append((job[0], job[7]))
+        return {"name": job[0], "seed": job[7], "paper_row": "", "train_s": 0.0, "final": {"ap@0.5": 0.5}}
+
+    monkeypatch.setattr(ablations, "run_variant", fake_run)
+    monkeypatch.setattr(ablations, "format_markdown", lambda results: "")
+    ablations.run_ablations(tmp_path, 3, ("full", "no_refine", "one_block"), jobs=1, seeds=(0, 1, 2),
+                            variant_seeds=2)
+    assert order == [("full", 0), ("full", 1), ("full", 2), ("no_refine", 0), ("one_block", 0),
+                     ("no_refine", 1), ("one_block", 1)]
+    with pytest.raises(ValueError, match="variant_seeds"):
+        ablations.run_ablations(tmp_path, 3, ("full",), jobs=1, seeds=(0,), variant_seeds=2)
+
+
+def test_multi_seed_table_gives_mean_spread_and_marks_only_differences_beyond_the_noise():
+    from minidetra.ablations import format_markdown, resolved, summarize
+
+    def row(name, seed, ap, ade):
+        final = {k: 0.5 for k in TABLE_KEYS} | {"ap@0.5": ap, "ade@6": ade}
+        return {"name": name, "seed": seed, "paper_row": "V", "final": final,
+                "relaxed": {"recall": 0.5, "mr@6": 0.1, "ade@1": 1.0, "ade@6": 1.0, "fde@6": 1.0},
+                "val_loss": {"init": 1.0, "det": 1.0, "for": 1.0}}
+
+    rows = [row("full", 0, 0.80, 1.0), row("full", 1, 0.84, 1.2), row("full", 2, 0.82, None),
+            row("no_refine", 0, 0.70, 1.1), row("no_refine", 1, 0.72, 1.3),      # AP range below full's
+            row("one_block", 0, 0.79, 1.0), row("one_block", 1, 0.81, 1.0)]      # overlaps full's range
+    summary = summarize(rows)
+    assert summary["full"]["seeds"] == [0, 1, 2] and summary["full"]["ade@6"] is None   # one seed has no value
+    assert summary["full"]["ap@0.5"]["mean"] == pytest.approx(0.82)
+    assert summary["full"]["ap@0.5"]["half_range"] == pytest.approx(0.02)
+    assert resolved(summary["no_refine"]["ap@0.5"], summary["full"]["ap@0.5"])
+    assert not resolved(summary["one_block"]["ap@0.5"], summary["full"]["ap@0.5"])
+    assert not resolved({"values": [0.1]}, {"values": [0.9, 0.95]})            # one seed: no noise estimate
+    table = format_markdown({"steps": 9, "seed": 0, "seeds": [0, 1, 2], "data": "d", "val_data": "v",
+                             "split": "test", "batch_size": 4, "command": "c", "wall_s": 60, "variants": rows})
+    line = {cells.split(" | ")[0].strip("| "): cells for cells in table.splitlines() if cells.startswith("| ")}
+    assert "| 82.0 ± 2.0 |" in line["full"] and "| 71.0 ± 1.0 * |" in line["no_refine"]
+    assert "| 80.0 ± 1.0 |" in line["one_block"] and "*" not in line["one_block"]
+    assert "| full (seed 2) |" in table                                         # and a row per run
