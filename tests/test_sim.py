@@ -1,13 +1,10 @@
 """Tests of the toy-world simulator (SPEC §5): the promises a scene makes, checked from its arrays alone.
 
 Geometry is checked against independent code: shapely polygons for box overlaps, a brute-force point-to-segment
-distance for "on a lane", and a point-in-box count for the LiDAR points per object.
-Run `python tests/test_sim.py` for the generation benchmark (not a test).
+distance for "on a lane", and a point-in-box count for the LiDAR points per object. The time it takes to
+generate a scene is a benchmark, not a test: `python -m minidetra bench data`.
 """
 from __future__ import annotations
-
-import io
-import time
 
 import numpy as np
 import pytest
@@ -18,6 +15,9 @@ from minidetra.config import WorldConfig
 from minidetra.data.schema import (BEHAVIOURS, BOUNDARY_CURB, BOUNDARY_DASHED, BOUNDARY_NONE, BOUNDARY_SOLID,
                                    FIXED_SIZES, SCENE_ARRAYS)
 from minidetra.sim import generate_scene, simulate_world
+from minidetra.sim.roads import PARKING_STRIP
+from minidetra.sim.traffic import (B_COMMIT, CURB_GAP, DRIVE_ON, NO_RED_LIGHT, STOP, VEHICLE_TYPES, _poses,
+                                   obstacle_ahead, red_light_decisions)
 
 CFG = WorldConfig()
 SEEDS = (0, 2, 3, 4, 5, 12, 13, 16, 17, 23)   # all layouts and behaviours; 2, 4, 13, 16, 17, 23 branch
@@ -357,23 +357,47 @@ def test_bad_config_is_rejected():
 
 
 # ------------------------------------------------------------------------------------------------------------
-# Benchmark (not a test): python tests/test_sim.py
+# Traffic rules, checked piece by piece
 # ------------------------------------------------------------------------------------------------------------
-def benchmark(num_scenes: int = 100) -> None:
-    start = time.perf_counter()
-    sizes, points, targets = [], [], []
-    for seed in range(num_scenes):
-        scene = generate_scene(seed)
-        buf = io.BytesIO()
-        np.savez_compressed(buf, **scene)
-        sizes.append(len(buf.getvalue()))
-        points.append(len(scene["points"]))
-        targets.append(len(scene["boxes"]))
-    seconds = time.perf_counter() - start
-    print(f"{num_scenes} scenes in {seconds:.1f} s ({seconds / num_scenes:.3f} s/scene, includes compression); "
-          f"{np.mean(sizes) / 1e3:.0f} KB/scene (min {min(sizes) / 1e3:.0f}, max {max(sizes) / 1e3:.0f}); "
-          f"{np.mean(points):.0f} points/scene; {np.mean(targets):.1f} targets/scene")
+def test_parked_cars_fit_in_the_parking_strip():
+    """Parked vehicles are cars; CURB_GAP plus the widest car must fit between the lane edge and the curb line."""
+    widest_car = VEHICLE_TYPES["car"][2][1]
+    assert CURB_GAP + widest_car <= PARKING_STRIP
 
 
-if __name__ == "__main__":
-    benchmark()
+def test_red_light_decisions_follow_the_rule_and_obstacle_ahead_only_reads():
+    """Against a per-vehicle loop: facing red, a vehicle stops unless that needs more than B_COMMIT m/s^2; the
+    decision sticks while the light stays red and is forgotten on green. `obstacle_ahead` changes none of its
+    inputs, and for a stopping vehicle a red line nearer than the vehicle ahead becomes the (standing) obstacle."""
+    seen, replaced = set(), 0
+    for seed in (3, 17, 23):
+        world = simulate_world(seed)
+        table, tr, valid = world.table, world.traffic, world.run.valid[-1]
+        all_red = np.zeros(world.signal.num_groups, dtype=bool)
+        none = np.full(tr.n, NO_RED_LIGHT)
+        decision = red_light_decisions(table, tr, valid, all_red, none)
+        assert (none == NO_RED_LIGHT).all()                                     # a new array, the old one kept
+        to_line = np.full(tr.n, np.inf)
+        for i in range(tr.n):
+            if not valid[i] or tr.parked[i] or table.signal_group[tr.lane[i]] < 0:
+                assert decision[i] == NO_RED_LIGHT
+                continue
+            to_line[i] = table.length[tr.lane[i]] - tr.s[i] - tr.length[i] / 2
+            needed = tr.speed[i] ** 2 / (2 * max(to_line[i], 0.1))                # m/s^2 to stop at the line
+            assert decision[i] == (DRIVE_ON if needed > B_COMMIT else STOP)
+        seen |= set(decision.tolist())
+        swapped = np.select([decision == STOP, decision == DRIVE_ON], [DRIVE_ON, STOP], decision)
+        np.testing.assert_array_equal(red_light_decisions(table, tr, valid, all_red, swapped), swapped)
+        assert (red_light_decisions(table, tr, valid, ~all_red, swapped) == NO_RED_LIGHT).all()
+
+        pose = _poses(table, tr)
+        inputs = [pose, valid, all_red, tr.s, tr.speed, tr.lane]
+        kept = [a.copy() for a in inputs]
+        gap, v_lead = obstacle_ahead(table, tr, pose, valid, all_red, stopping=np.zeros(tr.n, dtype=bool))
+        gap_s, v_lead_s = obstacle_ahead(table, tr, pose, valid, all_red, stopping=decision == STOP)
+        assert all(np.array_equal(a, b) for a, b in zip(inputs, kept))
+        line = (decision == STOP) & (to_line < gap)
+        np.testing.assert_array_equal(gap_s, np.where(line, to_line, gap))
+        np.testing.assert_array_equal(v_lead_s, np.where(line, 0.0, v_lead))
+        replaced += int(line.sum())
+    assert seen == {NO_RED_LIGHT, STOP, DRIVE_ON} and replaced > 0

@@ -1,8 +1,7 @@
 """Benchmark of the refinement transformer's attention layers (paper §3.2): what factorized self-attention,
 deformable LiDAR attention and k-nearest map attention save against their global counterparts.
 
-    python -m minidetra.benchmarks.attention --preset tiny
-    python -m minidetra.benchmarks.attention --preset paper --memory-budget-gb 4
+    python -m minidetra bench attention [--preset tiny] [--repeats 3] [--memory-budget-gb 4] [--no-memory]
 
 Three comparisons, each as the number of queries N and the number of tokens grow (batch 1, forward pass in
 eval mode under `torch.no_grad()`, at the preset's d, heads, F, T, k and l):
@@ -16,9 +15,10 @@ eval mode under `torch.no_grad()`, at the preset's d, heads, F, T, k and l):
 * map: k-nearest map attention against global attention to all M map tokens, at the three map time steps.
   Theory: M / k.
 
-Measured: `*_ms`, the minimum wall-clock time over `repeats` runs after one warm-up (minimum, because this
-machine is shared); `*_mb`, the peak of the tensor memory allocated during one call, from the memory events
-of `torch.profiler` (exact tensor bytes, inputs and weights excluded). A "global" variant whose estimated
+Measured: `*_ms`, the minimum time per call (minimum, because this machine is shared) from `timing.time_call`:
+at least `repeats` timed calls after one warm-up, more when they fit in 0.2 s; `*_mb`, the peak of the tensor
+memory allocated during one call, from the memory events of `torch.profiler` (exact tensor bytes, inputs and
+weights excluded). A "global" variant whose estimated
 memory exceeds `memory_budget_gb` is not run (its time and memory are None); the row still gives the theory.
 Ratios are global / local, next to two predictions: `theory_ratio`, the simple count above, and
 `flops_ratio`, an analytic FLOP count that also includes the projections, pose-encoding MLPs and FFNs
@@ -27,15 +27,14 @@ larger for the local variants, hide the savings. Inputs are random: the costs do
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import os
-import time
 from typing import Callable
 
 import torch
 
+from minidetra.benchmarks.timing import time_call
 from minidetra.config import ModelConfig, get_config
 from minidetra.lidar.encoder import bev_centroids
 from minidetra.model.attention import (AttentionResidual, ModeSelfAttention, MultiHeadAttention,
@@ -74,16 +73,10 @@ def peak_tensor_mb(fn: Callable[[], object]) -> float:
     return peak / 1e6
 
 
-def min_time_ms(fn: Callable[[], object], repeats: int) -> float:
-    """Minimum wall-clock milliseconds over `repeats` runs after one warm-up (fewer when a run takes > 2 s)."""
-    start = time.perf_counter()
-    fn()
-    best = time.perf_counter() - start
-    for _ in range(repeats if best < 2.0 else 0):
-        start = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - start)
-    return 1e3 * best
+def min_time_ms(fn: Callable[[], object], repeats: int = 3) -> float:
+    """Minimum milliseconds per call of `fn()` at the current torch thread count (`timing.time_call`: at least
+    `repeats` timed calls after one warm-up)."""
+    return 1e3 * time_call(fn, runs=repeats).min
 
 
 def flops_self_attention(N: int, F: int, T: int, d: int, ffn_mult: int) -> tuple[float, float]:
@@ -271,18 +264,8 @@ def format_rows(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Benchmark local vs global attention of the refinement transformer.")
-    parser.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--memory-budget-gb", type=float, default=3.0)
-    parser.add_argument("--no-memory", action="store_true", help="skip the profiler-based memory measurement")
-    args = parser.parse_args(argv)
-    rows = bench_attention(args.preset, repeats=args.repeats, threads=args.threads, memory=not args.no_memory,
-                           memory_budget_gb=args.memory_budget_gb)
-    print(format_rows(rows))
+if __name__ == "__main__":                 # notebooks 05 and 06 cite `python -m minidetra.benchmarks.attention`
+    import sys
 
-
-if __name__ == "__main__":
-    main()
+    from minidetra.benchmarks.__main__ import main
+    raise SystemExit(main(["attention", *sys.argv[1:]]))

@@ -1,13 +1,13 @@
 """Benchmark of the LiDAR encoder: parameters, time per scene and peak memory on this machine.
 
-    python -m minidetra.benchmarks.lidar --preset tiny --batch 4
-    python -m minidetra.benchmarks.lidar --preset paper --batch 1 --no-backward
+    python -m minidetra bench encoders [--preset tiny] [--repeats 5] [--threads 2] [--no-backward]
 
 What is measured
-* time: the median and the minimum over `repeats` runs (after one warm-up run) of
+* time: the median and the minimum per run of
   - forward: `model.eval()` under `torch.no_grad()` (inference), and
   - forward + backward: `model.train()`, forward, then backward of the sum of all three maps,
-  divided by the batch size (seconds per scene), with `torch.set_num_threads(threads)`. On a machine shared
+  divided by the batch size (seconds per scene), from `timing.time_call` at `threads` torch threads (at least
+  `repeats` timed runs after the memory pass below and the timer's own warm-up run). On a machine shared
   with other jobs the median can be far above the minimum (a descheduled OpenMP thread stalls the others);
   the minimum is the better estimate of the cost on idle cores.
 * memory: each measurement runs in a fresh process (multiprocessing "spawn"). Peak memory is the process's
@@ -18,19 +18,17 @@ What is measured
 
 Inputs are synthetic unless `data` names a data folder: `points_per_scene` points uniform in the RoI square
 with z in [-0.3, 2.5] m and t among the 5 sweep times, all valid. The toy world's scenes hold a few tens of
-thousands of points each; pass `data="data_tiny"` to use real scenes instead.
+thousands of points each; pass `data="data_tiny"` to use real scenes instead (`bench encoders` does).
 """
 from __future__ import annotations
 
-import argparse
 import concurrent.futures
 import multiprocessing
 import resource
-import statistics
-import time
 
 import torch
 
+from minidetra.benchmarks.timing import time_call
 from minidetra.config import get_config
 from minidetra.lidar import LidarEncoder
 
@@ -76,19 +74,11 @@ def _measure(preset: str, batch: int, points_per_scene: int, data: str | None, b
 
     model.train(backward)
     before = _rss_kib()
-    start = time.perf_counter()
-    run()
-    first = time.perf_counter() - start
+    run()                                                      # the memory pass (also a warm-up)
     peak_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    times = times or [first]
-    return {"seconds_per_scene": statistics.median(times) / batch, "min_seconds_per_scene": min(times) / batch,
-            "peak_mib": peak_mib,
-            "points_per_scene": float(valid.sum()) / batch}
+    timing = time_call(run, runs=max(repeats, 1), threads=threads)
+    return {"seconds_per_scene": timing.median / batch, "min_seconds_per_scene": timing.min / batch,
+            "peak_mib": peak_mib, "points_per_scene": float(valid.sum()) / batch}
 
 
 def bench_lidar_encoder(preset: str, batch: int, points_per_scene: int = 40_000, backward: bool = True,
@@ -117,18 +107,8 @@ def bench_lidar_encoder(preset: str, batch: int, points_per_scene: int = 40_000,
     return result
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description="Benchmark the LiDAR encoder on CPU.")
-    parser.add_argument("--preset", choices=["tiny", "paper"], default="tiny")
-    parser.add_argument("--batch", type=int, default=4)
-    parser.add_argument("--points", type=int, default=40_000, help="synthetic points per scene")
-    parser.add_argument("--data", default=None, help="use real scenes from this data folder (split train)")
-    parser.add_argument("--no-backward", action="store_true", help="only time the forward pass")
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--threads", type=int, default=2)
-    args = parser.parse_args(argv)
-    r = bench_lidar_encoder(args.preset, args.batch, args.points, not args.no_backward, args.repeats,
-                            args.threads, args.data)
+def print_report(r: dict) -> None:
+    """Print a `bench_lidar_encoder` result: one header line, one line per measured pass."""
     print(f"LiDAR encoder, preset {r['preset']}: grid {r['grid']} x {r['grid']}, {r['params']:,} parameters, "
           f"batch {r['batch']}, {r['points_per_scene']:.0f} points/scene, {r['threads']} threads")
     for key, name in (("forward", "forward (eval, no_grad)"), ("forward_backward", "forward + backward (train)")):
@@ -136,7 +116,3 @@ def main(argv: list[str] | None = None) -> None:
             print(f"  {name}: median {r[f'{key}_s_per_scene']:.3f} s/scene, min {r[f'{key}_min_s_per_scene']:.3f} "
                   f"s/scene (min {r[f'{key}_min_s_per_scene'] * r['batch']:.3f} s/batch), "
                   f"peak +{r[f'{key}_peak_mib']:.0f} MiB")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,12 +1,13 @@
 """Benchmark of the lane graph + map encoder (paper §3.1 "Map encoder") on this machine's CPU.
 
-`python -m minidetra.benchmarks.map [--data data_tiny] [--threads 2]` prints, for the `tiny` preset on a batch
-of 4 scenes and the `paper` preset on one scene: parameters, lane-graph size, the numpy lane-graph build time,
-forward and forward+backward time per scene, and memory.
+`python -m minidetra bench encoders [--data data_tiny] [--threads 2]` prints (after the LiDAR encoder), for the
+`tiny` preset on a batch of 4 scenes and the `paper` preset on one scene: parameters, lane-graph size, the numpy
+lane-graph build time, forward and forward+backward time per scene, and memory.
 
 What is measured
-  * times: median wall-clock seconds over `repeats` runs after one warm-up, divided by the batch size; the
-    forward runs in eval mode under `torch.no_grad()`, forward+backward in train mode with a sum loss.
+  * times: median seconds per call from `timing.time_call` (at least `repeats` timed calls after one warm-up),
+    divided by the batch size; the forward runs in eval mode under `torch.no_grad()`, forward+backward in train
+    mode with a sum loss.
   * `saved_for_backward_mb`: bytes of the distinct tensors autograd keeps for the backward pass (counted with
     `torch.autograd.graph.saved_tensors_hooks`), i.e. the activation memory of one training step.
   * `peak_rss_mb`: the process's peak resident set size so far (`resource.getrusage`); it includes Python,
@@ -16,14 +17,12 @@ Scenes come from `data_root/split` when that folder holds a dataset, otherwise f
 """
 from __future__ import annotations
 
-import argparse
 import resource
-import statistics
-import time
 from pathlib import Path
 
 import torch
 
+from minidetra.benchmarks.timing import time_call
 from minidetra.config import get_config
 from minidetra.map.encoder import MapEncoder
 from minidetra.map.examples import make_toy_lanes, rigid_transform_lanes
@@ -40,25 +39,13 @@ def _scenes(batch: int, data_root: str | Path | None, split: str) -> tuple[list[
     return [rigid_transform_lanes(toy, 0.5 * i, (2.0 * i, -1.0 * i)) for i in range(batch)], "handmade"
 
 
-def _median_time(fn, repeats: int) -> float:
-    fn()                                                                       # warm-up
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def bench_map_encoder(preset: str = "tiny", batch: int = 4, data_root: str | Path | None = "data_tiny",
                       split: str = "train", repeats: int = 5, seed: int = 0) -> dict:
     """Measure the map encoder of `preset` on `batch` scenes; returns a dict of figures (see module docstring)."""
     cfg = get_config(preset).model.map
     scenes, source = _scenes(batch, data_root, split)
-    t0 = time.perf_counter()
-    graphs = [build_lane_graph(s, cfg) for s in scenes]
-    build_s = (time.perf_counter() - t0) / batch
-    lane_graph = collate_lane_graphs(graphs)
+    build_s = time_call(lambda: [build_lane_graph(s, cfg) for s in scenes], runs=repeats).median / batch
+    lane_graph = collate_lane_graphs([build_lane_graph(s, cfg) for s in scenes])
     torch.manual_seed(seed)
     enc = MapEncoder(cfg)
 
@@ -72,8 +59,8 @@ def bench_map_encoder(preset: str = "tiny", batch: int = 4, data_root: str | Pat
         enc.zero_grad(set_to_none=True)
         enc(lane_graph)["tokens"].sum().backward()
 
-    fwd = _median_time(forward, repeats)
-    fwd_bwd = _median_time(forward_backward, repeats)
+    fwd = time_call(forward, runs=repeats).median
+    fwd_bwd = time_call(forward_backward, runs=repeats).median
 
     saved: dict[tuple, int] = {}
 
@@ -100,23 +87,11 @@ def bench_map_encoder(preset: str = "tiny", batch: int = 4, data_root: str | Pat
     }
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", default="data_tiny")
-    parser.add_argument("--split", default="train")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    for preset, batch in (("tiny", 4), ("paper", 1)):
-        r = bench_map_encoder(preset, batch, args.data, args.split)
-        print(f"map encoder [{preset}, batch {batch}, {r['source']}, {r['threads']} threads]: "
-              f"{r['parameters']:,} parameters, {r['nodes_per_scene']:.0f} nodes / {r['edges_per_scene']:.0f} "
-              f"edges per scene; graph build {1e3 * r['graph_build_s_per_scene']:.1f} ms, fwd "
-              f"{1e3 * r['fwd_s_per_scene']:.1f} ms, fwd+bwd {1e3 * r['fwd_bwd_s_per_scene']:.1f} ms per scene "
-              f"({1e3 * r['fwd_bwd_s_batch']:.1f} ms per batch); saved for backward "
-              f"{r['saved_for_backward_mb']:.1f} MB, peak RSS {r['peak_rss_mb']:.0f} MB")
-
-
-if __name__ == "__main__":
-    main()
+def print_report(r: dict) -> None:
+    """Print a `bench_map_encoder` result on one line."""
+    print(f"map encoder [{r['preset']}, batch {r['batch']}, {r['source']}, {r['threads']} threads]: "
+          f"{r['parameters']:,} parameters, {r['nodes_per_scene']:.0f} nodes / {r['edges_per_scene']:.0f} "
+          f"edges per scene; graph build {1e3 * r['graph_build_s_per_scene']:.1f} ms, fwd "
+          f"{1e3 * r['fwd_s_per_scene']:.1f} ms, fwd+bwd {1e3 * r['fwd_bwd_s_per_scene']:.1f} ms per scene "
+          f"({1e3 * r['fwd_bwd_s_batch']:.1f} ms per batch); saved for backward "
+          f"{r['saved_for_backward_mb']:.1f} MB, peak RSS {r['peak_rss_mb']:.0f} MB")

@@ -1,20 +1,18 @@
 """Benchmark of `minidetra.metrics.evaluate_blocks` (every metric, every block) on this machine's CPU.
 
-`python -m minidetra.benchmarks.metrics [--scenes 40] [--blocks 4] [--queries 32] [--threads 1]` builds a split
+`python -m minidetra bench metrics [--scenes 40] [--blocks 4] [--queries 32] [--threads 1]` builds a split
 of synthetic scenes (up to 18 ground-truth vehicles, as in the toy world) and, per block, `queries` noisy
-detections with F = 6 forecasts (the `tiny` preset's N = 32); it prints the wall-clock seconds of one
-`evaluate_blocks` call and its share per metric family for one block. Targets come from `--data DIR/val` when
-that folder holds a dataset.
+detections with F = 6 forecasts (the `tiny` preset's N = 32); it prints the seconds of one `evaluate_blocks`
+call and its share per metric family for one block. Targets come from `--data DIR/val` when that folder holds a
+dataset. Times are medians per call from `timing.time_call` (one warm-up call, then at least one timed call).
 """
 from __future__ import annotations
 
-import argparse
-import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
+from minidetra.benchmarks.timing import time_call
 from minidetra.metrics.detection import detection_curve
 from minidetra.metrics.evaluate import evaluate_blocks
 from minidetra.metrics.forecasting import forecasting_metrics
@@ -46,42 +44,37 @@ def synthetic_prediction(rng: np.random.Generator, tgt: dict, n: int, f: int = 6
     return {"boxes": boxes, "scores": rng.random(n), "traj": traj, "mode_probs": rng.dirichlet(np.ones(f), n)}
 
 
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", type=int, default=40)
-    parser.add_argument("--blocks", type=int, default=4)
-    parser.add_argument("--queries", type=int, default=32)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--data", type=str, default=None)
-    args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
+def bench_metrics(scenes: int = 40, blocks: int = 4, queries: int = 32, threads: int = 1,
+                  data: str | Path | None = None) -> dict:
+    """Seconds of one `evaluate_blocks` call over `blocks` blocks of `queries` detections per scene, and of each
+    metric family for one block. Returns {"scenes", "blocks", "queries", "threads", "total_s", "parts_s"}."""
     rng = np.random.default_rng(0)
-    if args.data and (Path(args.data) / "manifest.json").is_file():
+    if data and (Path(data) / "manifest.json").is_file():
         from minidetra.data.dataset import SceneDataset
-        ds = SceneDataset(args.data, "val")
-        targets = [ds[i] for i in range(min(args.scenes, len(ds)))]
+        ds = SceneDataset(data, "val")
+        targets = [ds[i] for i in range(min(scenes, len(ds)))]
     else:
-        targets = [synthetic_target(rng) for _ in range(args.scenes)]
-    blocks = [[synthetic_prediction(rng, t, args.queries) for t in targets] for _ in range(args.blocks)]
-    start = time.perf_counter()
-    evaluate_blocks(blocks, targets)
-    total = time.perf_counter() - start
-    preds, tgts = load_split(blocks[-1], targets)
-    parts = {}
-    t0 = time.perf_counter(); ious = split_ious(preds, tgts); parts["rotated IoU"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for thr in (0.3, 0.5, 0.7):
-        detection_curve(preds, tgts, ious, thr)
-    parts["AP x3"] = time.perf_counter() - t0
-    t0 = time.perf_counter(); occupancy_ap(preds, tgts); parts["OccAP"] = time.perf_counter() - t0
-    t0 = time.perf_counter(); traj_ap(preds, tgts, ious=ious); parts["TrajAP"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    forecasting_metrics(preds, tgts, ious=ious)
-    parts["forecasting"] = time.perf_counter() - t0
-    print(f"evaluate_blocks: {len(targets)} scenes x {args.blocks} blocks x {args.queries} queries: {total:.2f} s "
-          f"({total / (len(targets) * args.blocks) * 1e3:.1f} ms per scene and block, {args.threads} thread(s))")
-    print("one block: " + ", ".join(f"{k} {v:.2f} s" for k, v in parts.items()))
+        targets = [synthetic_target(rng) for _ in range(scenes)]
+    predictions = [[synthetic_prediction(rng, t, queries) for t in targets] for _ in range(blocks)]
+
+    def seconds(fn) -> float:
+        return time_call(fn, runs=1, threads=threads).median
+
+    total = seconds(lambda: evaluate_blocks(predictions, targets))
+    preds, tgts = load_split(predictions[-1], targets)
+    ious = split_ious(preds, tgts)
+    parts = {"rotated IoU": seconds(lambda: split_ious(preds, tgts)),
+             "AP x3": seconds(lambda: [detection_curve(preds, tgts, ious, thr) for thr in (0.3, 0.5, 0.7)]),
+             "OccAP": seconds(lambda: occupancy_ap(preds, tgts)),
+             "TrajAP": seconds(lambda: traj_ap(preds, tgts, ious=ious)),
+             "forecasting": seconds(lambda: forecasting_metrics(preds, tgts, ious=ious))}
+    return {"scenes": len(targets), "blocks": blocks, "queries": queries, "threads": threads, "total_s": total,
+            "parts_s": parts}
 
 
-if __name__ == "__main__":
-    main()
+def print_report(r: dict) -> None:
+    """Print a `bench_metrics` result: the whole call, then one block's share per metric family."""
+    total = r["total_s"]
+    print(f"evaluate_blocks: {r['scenes']} scenes x {r['blocks']} blocks x {r['queries']} queries: {total:.2f} s "
+          f"({total / (r['scenes'] * r['blocks']) * 1e3:.1f} ms per scene and block, {r['threads']} thread(s))")
+    print("one block: " + ", ".join(f"{k} {v:.2f} s" for k, v in r["parts_s"].items()))

@@ -1,6 +1,6 @@
 """Timings of the whole model against the budgets of SPEC §6.
 
-    python -m minidetra.benchmarks.model [--data data_tiny] [--threads 2] [--skip-paper] [--checkpoint CKPT]
+    python -m minidetra bench model [--data data_tiny] [--threads 2] [--preset tiny] [--checkpoint CKPT]
 
 Measures, on the CPU and thread count given:
 
@@ -12,35 +12,26 @@ Measures, on the CPU and thread count given:
 * evaluation of the val split with a ``tiny`` model (a checkpoint if given, else untrained weights): the
   forward passes and every metric of every block -- budget: < 1 min on 2 cores.
 
-Timings are wall-clock medians over a few repetitions after one warm-up run; they vary with the machine and
-with whatever else runs on it. This is a benchmark, not a test: nothing here asserts.
+Timings are medians per call from `timing.time_call` (at least 3 timed calls after one warm-up; 1 for the
+paper forward); the evaluation is one end-to-end run of the `evaluate` command's code, so it is timed once with
+`time.perf_counter`, cold caches included, as a user would see it. All vary with the machine and with whatever
+else runs on it. This is a benchmark, not a test: nothing here asserts.
 """
 from __future__ import annotations
 
-import argparse
 import resource
-import statistics
 import time
 from pathlib import Path
 from typing import Callable
 
 import torch
 
+from minidetra.benchmarks.timing import time_call
 from minidetra.config import get_config
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.losses import total_loss
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.model.detra import DeTra, count_parameters
-
-
-def _median_time(fn: Callable[[], object], repeats: int) -> float:
-    fn()                                                    # warm-up (allocations, lazy inits)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def _peak_rss_mb() -> float:
@@ -64,7 +55,8 @@ def tiny_forward_backward(data: Path, repeats: int = 3) -> dict:
         with torch.no_grad():
             model(batch)
 
-    return {"tiny_fwd_bwd_s": _median_time(step, repeats), "tiny_fwd_s": _median_time(forward, repeats),
+    return {"tiny_fwd_bwd_s": time_call(step, runs=repeats).median,
+            "tiny_fwd_s": time_call(forward, runs=repeats).median,
             "tiny_params": count_parameters(model)["total"]}
 
 
@@ -80,7 +72,7 @@ def paper_forward(data: Path, repeats: int = 1) -> dict:
         with torch.no_grad():
             model(batch)
 
-    return {"paper_fwd_s": _median_time(forward, repeats), "paper_params": count_parameters(model)["total"],
+    return {"paper_fwd_s": time_call(forward, runs=repeats).median, "paper_params": count_parameters(model)["total"],
             "peak_rss_mb_after_paper": _peak_rss_mb()}
 
 
@@ -116,32 +108,21 @@ def evaluation_time(data: Path, checkpoint: Path | None = None, split: str = "va
 
 
 def bench_model(data: Path = Path("data_tiny"), threads: int = 2, checkpoint: Path | None = None,
-                skip_paper: bool = False) -> dict:
-    """Run every timing above with `threads` torch threads, print one line per measurement, return them all."""
+                presets: tuple[str, ...] = ("tiny", "paper")) -> dict:
+    """Run the timings above of `presets` with `threads` torch threads, print one line per measurement, return
+    them all."""
     torch.set_num_threads(threads)
     results: dict = {"threads": threads}
-    for name, fn in (("tiny forward/backward", lambda: tiny_forward_backward(data)),
-                     ("tiny training throughput", lambda: training_throughput(data)),
-                     ("evaluation (val split)", lambda: evaluation_time(data, checkpoint)),
-                     ("paper forward", None if skip_paper else lambda: paper_forward(data))):
-        if fn is None:
-            continue
+    measurements: list[tuple[str, Callable[[], dict]]] = []
+    if "tiny" in presets:
+        measurements += [("tiny forward/backward", lambda: tiny_forward_backward(data)),
+                         ("tiny training throughput", lambda: training_throughput(data)),
+                         ("evaluation (val split)", lambda: evaluation_time(data, checkpoint))]
+    if "paper" in presets:
+        measurements.append(("paper forward", lambda: paper_forward(data)))
+    for name, fn in measurements:
         out = fn()
         results.update(out)
         print(f"{name:28s} " + ", ".join(f"{k} = {v:.3g}" if isinstance(v, float) else f"{k} = {v}"
                                           for k, v in out.items()), flush=True)
     return results
-
-
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m minidetra.benchmarks.model", description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=Path("data_tiny"))
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-    p.add_argument("--checkpoint", type=Path, default=None, help="tiny checkpoint for the evaluation timing")
-    p.add_argument("--skip-paper", action="store_true", help="leave out the (slow) paper forward pass")
-    args = p.parse_args(argv)
-    return bench_model(args.data, args.threads, args.checkpoint, args.skip_paper)
-
-
-if __name__ == "__main__":
-    main()

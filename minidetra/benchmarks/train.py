@@ -5,7 +5,9 @@
 Prints, for the real training step of `minidetra.train` (a batch of the preset's size, augmented as in
 training, forward, loss, backward, gradient clipping, AdamW, schedule):
 
-* **scenes/s** and seconds per step (median over ``--steps`` steps after one warm-up step);
+* **scenes/s** and seconds per step (median over ``--steps`` steps after one warm-up step; each step sees a new
+  batch and its stages are stamped inside it, so the steps are timed with `time.perf_counter`, not with
+  `timing.time_call`, which repeats one unchanged call);
 * **time per stage**: data (augmentation, lane graphs, collate), LiDAR encoder, map encoder, header + NMS (the
   header's convolutions, NMS, top-N and the initial volumes), every layer of every refinement block (L, M, T, F,
   O) and its pose update, loss (matching included), backward, optimiser. A forward stage is the time from its
@@ -13,7 +15,7 @@ training, forward, loss, backward, gradient clipping, AdamW, schedule):
 * **GFLOP per step** counted by `torch.utils.flop_counter.FlopCounterMode` over forward + backward (it counts
   matrix products, convolutions and attention -- the arithmetic that matters -- not element-wise ops), and the
   achieved **GFLOP/s** as a share of this machine's own fp32 matrix-product rate, measured here at the same
-  thread count on a 2048 x 2048 product;
+  thread count on a 2048 x 2048 product (the minimum of `timing.time_call`);
 * with ``--compare REV``: the same step (fixed batches, no augmentation, only APIs every revision has) timed
   for git revision REV, checked out in a temporary worktree, and for the working tree, alternately (A B A B) in
   fresh processes, and the ratio of their scenes/s. This machine's absolute speed drifts between runs; a ratio
@@ -26,7 +28,6 @@ This is a benchmark, not a test: nothing here asserts. Speed figures belong here
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import statistics
@@ -38,6 +39,7 @@ from pathlib import Path
 
 import torch
 
+from minidetra.benchmarks.timing import time_call
 from minidetra.config import get_config
 
 # The step that --compare times in both trees: only names every revision of minidetra has had since the first.
@@ -70,11 +72,8 @@ print(json.dumps({"step_s": sorted(times)[len(times) // 2], "batch_size": bs}))
 
 def matmul_rate(threads: int, n: int = 2048, repeats: int = 3) -> float:
     """This machine's fp32 matrix-product rate (GFLOP/s) at `threads` threads: best of `repeats` n x n products."""
-    from minidetra.benchmarks.attention import min_time_ms
-
-    torch.set_num_threads(threads)
     a, b = torch.randn(n, n), torch.randn(n, n)
-    return 2 * n ** 3 / (min_time_ms(lambda: a @ b, repeats) / 1e3) / 1e9
+    return 2 * n ** 3 / time_call(lambda: a @ b, runs=repeats, threads=threads).min / 1e9
 
 
 def _stage_modules(model: torch.nn.Module) -> list[tuple[str, torch.nn.Module]]:
@@ -217,25 +216,8 @@ def print_report(result: dict) -> None:
           f"{result['threads']} threads)")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(prog="python -m minidetra bench train", description=__doc__.splitlines()[0])
-    p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder with a train split")
-    p.add_argument("--threads", type=int, default=2, help="torch intra-op threads (default 2)")
-    p.add_argument("--steps", type=int, default=5, help="timed steps after one warm-up step (default 5)")
-    p.add_argument("--checkpoint", type=Path, default=None, help="start from these tiny weights (default: untrained)")
-    p.add_argument("--compare", metavar="REV", default=None,
-                   help="also time git revision REV side by side with the working tree and print the ratio")
-    args = p.parse_args(argv)
-    result = bench_train(args.data, args.threads, args.steps, args.checkpoint)
-    print_report(result)
-    if args.compare is not None:
-        cmp = compare(args.compare, args.data, args.threads, args.steps)
-        print(f"side by side ({args.threads} threads, best of 2 alternating runs of {args.steps} steps): "
-              + ", ".join(f"{name} {v:.2f} scenes/s" for name, v in cmp["scenes_per_s"].items())
-              + f"; speed-up {cmp['speedup']:.2f}x")
-        result["compare"] = cmp
-    return result
-
-
-if __name__ == "__main__":
-    main()
+def print_compare(cmp: dict, threads: int, steps: int) -> None:
+    """Print a `compare` result on one line."""
+    print(f"side by side ({threads} threads, best of 2 alternating runs of {steps} steps): "
+          + ", ".join(f"{name} {v:.2f} scenes/s" for name, v in cmp["scenes_per_s"].items())
+          + f"; speed-up {cmp['speedup']:.2f}x")
