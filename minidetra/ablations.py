@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -46,7 +45,8 @@ from typing import Any, Sequence
 
 import torch
 
-from minidetra.config import Config, get_config, to_dict
+from minidetra.atomic import write_text_atomic
+from minidetra.config import Config, from_dict, get_config, to_dict
 
 # name -> (ModelConfig changes, paper row, description)
 VARIANTS: dict[str, tuple[dict[str, Any], str, str]] = {
@@ -123,6 +123,35 @@ def evaluate_variant(checkpoint: str | Path, data: str | Path = "data_tiny", spl
             "val_loss": {k: v / len(dataset) for k, v in sums.items()}}
 
 
+def job_key(job: tuple) -> dict:
+    """Everything that decides a run's result: variant, seed, steps, data, evaluation split and the full config."""
+    name, steps, _, data, val_data, _, _, seed, split = job
+    return {"name": name, "seed": seed, "steps": steps, "data": str(data), "val_data": str(val_data),
+            "split": split, "config": to_dict(variant_config(name, steps, seed=seed))}
+
+
+def finished_row(job: tuple) -> dict | None:
+    """The stored result of `job` (out/<name>/seed<seed>/eval.json) if it was made for this very job, else None."""
+    name, _, out, *_ = job
+    done = Path(out) / name / f"seed{job[7]}" / "eval.json"
+    if not done.is_file():
+        return None
+    row = json.loads(done.read_text())
+    return row if same_job(row.get("job"), job_key(job)) else None
+
+
+def same_job(stored: dict | None, key: dict) -> bool:
+    """Whether a stored job record is `key`'s job. The configs are compared as `Config`s, so a record written
+    before a config field was added (the field then takes its default) still matches."""
+    if not isinstance(stored, dict) or {k: v for k, v in stored.items() if k != "config"} != \
+            {k: v for k, v in key.items() if k != "config"}:
+        return False
+    try:
+        return from_dict(Config, stored["config"]) == from_dict(Config, key["config"])
+    except (KeyError, TypeError, ValueError):            # a field this version does not know: another job
+        return False
+
+
 def run_variant(job: tuple) -> dict:
     """Train and evaluate one variant with one seed (top level, so a worker process can run it); returns its row.
 
@@ -136,24 +165,21 @@ def run_variant(job: tuple) -> dict:
 
     name, steps, out, data, val_data, threads, keep_weights, seed, split = job
     torch.set_num_threads(threads)
-    cfg = variant_config(name, steps, seed=seed)
-    key = {"name": name, "seed": seed, "steps": steps, "data": str(data), "val_data": str(val_data),
-           "split": split, "config": to_dict(cfg)}
+    cfg, key = variant_config(name, steps, seed=seed), job_key(job)
     run = Path(out) / name / f"seed{seed}"
     done, started = run / "eval.json", run / "job.json"
-    if done.is_file():
-        row = json.loads(done.read_text())
-        if row.get("job") == key:
-            return row
+    row = finished_row(job)
+    if row is not None:
+        return row
     # a run of this very job that stopped half-way (Ctrl-C, end of a session) continues from its last checkpoint
-    resume = started.is_file() and json.loads(started.read_text()) == key and (run / "last.pt").is_file()
+    resume = started.is_file() and same_job(json.loads(started.read_text()), key) and (run / "last.pt").is_file()
     if run.exists() and not resume:                      # made for another job: start again
         for f in run.iterdir():
             if f.is_file():
                 f.unlink()
     run.mkdir(parents=True, exist_ok=True)
     if not resume:
-        started.write_text(json.dumps(key, indent=2) + "\n")
+        write_text_atomic(started, json.dumps(key, indent=2) + "\n")
     train(cfg, run, data, resume=resume, progress=False)
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     results = evaluate_variant(run / "last.pt", val_data, split)
@@ -165,14 +191,8 @@ def run_variant(job: tuple) -> dict:
     if not keep_weights:
         for f in run.glob("*.pt"):
             f.unlink()
-    _write_atomic(done, json.dumps(row, indent=2) + "\n")
+    write_text_atomic(done, json.dumps(row, indent=2) + "\n")
     return row
-
-
-def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def logged_seconds(log: list[dict]) -> float:
@@ -189,14 +209,15 @@ def logged_seconds(log: list[dict]) -> float:
 def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequence[str] = DEFAULT_VARIANTS,
                   jobs: int = 2, data: str | Path = "data_tiny", keep_weights: bool = False,
                   val_data: str | Path = "data_tiny", seeds: Sequence[int] = (0,), split: str = "val",
-                  variant_seeds: int | None = None) -> dict:
+                  variant_seeds: int | None = None, collect: bool = False) -> dict:
     """Train `variants` on data/train and evaluate them on val_data/split (in `jobs` processes of one thread
     each); write results.json (a row per variant and seed) and results.md.
 
     The full model is trained once per seed of `seeds` (its spread is the noise floor); every other variant with
     the first `variant_seeds` of them (default: all). The full model's seeds run first, then the variants seed by
     seed, so that an ablation stopped half-way (and rerun: finished runs are reused, a half-done one resumes)
-    has its noise floor first and then a whole table per seed.
+    has its noise floor first and then a whole table per seed. With `collect`, nothing is trained: the tables
+    hold the runs of this job that are finished, and ``missing`` lists the others.
     """
     for name in variants:
         variant_config(name, steps)                      # fail early on an unknown name
@@ -211,12 +232,18 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
     work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights, seed, split)
             for name, seed in order]
     start = time.perf_counter()
+
     def report(row: dict) -> dict:
         print(f"  {row['name']} seed {row['seed']}: AP@0.5 {row['final']['ap@0.5']}, trained in "
               f"{row['train_s']} s", flush=True)
         return row
 
-    if jobs == 1:
+    missing: list[str] = []
+    if collect:                                          # the table of the runs finished so far; nothing trained
+        found = [(job, finished_row(job)) for job in work]
+        rows = [row for _, row in found if row is not None]
+        missing = [f"{job[0]} seed {job[7]}" for job, row in found if row is None]
+    elif jobs == 1:
         rows = [report(run_variant(job)) for job in work]
     else:
         import multiprocessing
@@ -225,7 +252,7 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
     results = {"steps": steps, "seed": seeds[0], "seeds": list(seeds), "variant_seeds": k, "data": str(data),
                "val_data": str(val_data), "split": split,
                "batch_size": get_config("tiny").train.batch_size, "jobs": jobs,
-               "wall_s": round(time.perf_counter() - start, 1),
+               "wall_s": round(sum(row["train_s"] for row in rows) if collect else time.perf_counter() - start, 1),
                "command": f"python -m minidetra ablate --out {out} --steps {steps} --jobs {jobs}"
                           + ("" if str(data) == "data_tiny" else f" --data {data}")
                           + ("" if str(val_data) == "data_tiny" else f" --val-data {val_data}")
@@ -233,9 +260,9 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
                           + ("" if tuple(seeds) == (0,) else " --seeds " + " ".join(map(str, seeds)))
                           + ("" if variant_seeds is None else f" --variant-seeds {variant_seeds}")
                           + ("" if split == "val" else f" --split {split}"),
-               "variants": rows, "summary": summarize(rows)}
-    _write_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
-    _write_atomic(out / "results.md", format_markdown(results))
+               "variants": rows, "summary": summarize(rows), "missing": missing}
+    write_text_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_text_atomic(out / "results.md", format_markdown(results))
     return results
 
 
@@ -310,7 +337,10 @@ def format_markdown(results: dict) -> str:
              f"{', '.join(map(str, seeds))}, trained on {results['data']}/train, evaluated on "
              f"{results.get('val_data', results['data'])}/{results['split']} "
              f"(final block). `n/a`: recall never reaches 80 % (in at least one seed).", "",
-             f"Command: `{results['command']}` ({results['wall_s'] / 60:.0f} min)", ""]
+             f"Command: `{results['command']}` ({results['wall_s'] / 60:.0f} min of training)", ""]
+    if results.get("missing"):
+        lines += [f"**Partial table**: {len(results['missing'])} run(s) not finished yet "
+                  f"({', '.join(results['missing'])}); rerun the command to train them.", ""]
     rows = results["variants"]
     if len(seeds) > 1:
         summary = summarize(rows)
@@ -356,9 +386,10 @@ def run_ablate(args: argparse.Namespace) -> int:
         print(f"error: unknown variants {unknown}; choose from {sorted(VARIANTS)}", file=sys.stderr)
         return 1
     results = run_ablations(args.out, args.steps, args.variants, args.jobs, args.data, args.keep_weights,
-                            args.val_data, args.seeds, args.split, args.variant_seeds)
+                            args.val_data, args.seeds, args.split, args.variant_seeds, args.collect)
     print((args.out / "results.md").read_text())
-    print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} in {results['wall_s'] / 60:.1f} min")
+    print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} "
+          f"({results['wall_s'] / 60:.1f} min of training)")
     return 0
 
 
@@ -381,5 +412,8 @@ def add_ablate_parser(sub: argparse._SubParsersAction) -> None:
                         "the noise floor of the table")
     p.add_argument("--variant-seeds", type=int, default=None, metavar="K",
                    help="train the variants other than full with the first K seeds only (default: all seeds)")
+    p.add_argument("--collect", action="store_true",
+                   help="train nothing: write the tables of the runs of this job finished so far (a partial table "
+                        "lists the missing runs)")
     p.add_argument("--split", default="val", help="split of --val-data that evaluates the variants (default val)")
     p.set_defaults(func=run_ablate)

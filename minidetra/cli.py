@@ -1,19 +1,20 @@
 """The command line: `python -m minidetra COMMAND ...` (SPEC §8, the public contract).
 
 Commands (each is one `_add_<command>` function in `COMMANDS` that registers a sub-parser and points it at a
-`run_<command>`; `train`, `evaluate` and `ablate` register parsers that live beside their code):
+`run_<command>`; `train`, `evaluate`, `bench` and `ablate` register parsers that live beside their code):
 
     python -m minidetra generate-data --split {train,val,test} --scenes N --seed S --out DIR [--workers 1]
     python -m minidetra check-data DIR
     python -m minidetra render SCENE.npz --out PNG
     python -m minidetra train --config {tiny,paper} --out RUN_DIR [--data DIR] [--resume]
     python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json FILE]
-    python -m minidetra bench [SUITE ...]
+    python -m minidetra bench [SUITE ...] [options]
     python -m minidetra ablate --out DIR [--variants NAME ...] [--steps N]
 
-Errors (`minidetra.errors.MinidetraError`: bad data, an unusable run folder, an option out of range) are one line
-on stderr, `error: <message>` (for data `error: <file>: <problem>`), and exit status 1; a command stopped by
-Ctrl-C says what it kept and exits with status 130. `main` turns these errors into the line and the status.
+Errors (`minidetra.errors.MinidetraError`: bad data, an unusable run folder or checkpoint, a file that cannot be
+written, an option out of range) are one line on stderr, `error: <message>` (for a file `error: <file>: <problem>`),
+and exit status 1; a command stopped by Ctrl-C says what it kept and exits with status 130. `main` turns these
+errors into the line and the status.
 """
 from __future__ import annotations
 
@@ -25,9 +26,10 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
+from minidetra.atomic import WriteError, atomic_write
 from minidetra.config import WorldConfig
-from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, check_data, new_manifest, read_manifest,
-                               save_scene, scene_file_name, scene_seed, write_manifest)
+from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, check_data, manifest_text, new_manifest,
+                               read_manifest, save_scene, scene_file_name, scene_seed)
 from minidetra.errors import Interrupted, MinidetraError, UsageError
 
 
@@ -90,22 +92,29 @@ def run_generate_data(args: argparse.Namespace) -> int:
     tmp.mkdir(parents=True)
     jobs = [(tmp / scene_file_name(i), i, scene_seed(args.seed, args.split, i), world) for i in range(args.scenes)]
     start = time.perf_counter()
+    untouched = f"{split_dir} and {manifest_path} are as they were"
     try:
         files = _generate_all(jobs, args.workers, args.split)
+        manifest["splits"][args.split] = {"base_seed": args.seed, "num_scenes": len(files), "files": files}
+        # 2) swap in. The new manifest's bytes are written first (a full disk fails here, before any old scene
+        # is replaced); the renames that follow need no space; the manifest's own rename comes last
+        with atomic_write(manifest_path) as f:
+            f.write(manifest_text(out, manifest).encode("utf-8"))
+            f.flush()
+            split_dir.mkdir(parents=True, exist_ok=True)
+            for entry in files:
+                os.replace(tmp / entry["name"], split_dir / entry["name"])
     except BaseException as err:
         for path in tmp.iterdir():                     # only what this run wrote
             path.unlink()
         tmp.rmdir()
         if isinstance(err, KeyboardInterrupt):
-            raise Interrupted(f"interrupted; {split_dir} and {manifest_path} are as they were") from None
+            raise Interrupted(f"interrupted; {untouched}") from None
+        if isinstance(err, WriteError):                # name the file as the user knows it, not the temporary one
+            raise WriteError(split_dir / err.path.name if err.path.parent == tmp else err.path, err.reason,
+                             untouched) from None
         raise
-    # 2) swap in: the new scenes, then the manifest (atomic), then the old scenes the new split no longer has
-    split_dir.mkdir(parents=True, exist_ok=True)
-    for entry in files:
-        os.replace(tmp / entry["name"], split_dir / entry["name"])
     tmp.rmdir()
-    manifest["splits"][args.split] = {"base_seed": args.seed, "num_scenes": len(files), "files": files}
-    write_manifest(out, manifest)
     for name in owned - {entry["name"] for entry in files}:
         (split_dir / name).unlink(missing_ok=True)
     size = sum((split_dir / f["name"]).stat().st_size for f in files)
@@ -178,7 +187,7 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
 
 
 # ------------------------------------------------------------------------------------------------------------
-# train / evaluate / bench / ablate: the parsers of train, evaluate and ablate live beside their code
+# train / evaluate / bench / ablate: their parsers live beside their code
 # ------------------------------------------------------------------------------------------------------------
 def _add_train(sub: argparse._SubParsersAction) -> None:
     from minidetra.train import add_train_parser
@@ -191,17 +200,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="speed and memory benchmarks (not tests)",
-                       description="Run minidetra's benchmarks; see `python -m minidetra.benchmarks --help`.")
-    p.add_argument("suites", nargs=argparse.REMAINDER, metavar="SUITE ...",
-                   help="encoders, attention, model, train, metrics, data; options after a single suite go to it "
-                        "(e.g. `bench train --compare HEAD~1`)")
-
-    def run_bench(args: argparse.Namespace) -> int:
-        from minidetra.benchmarks.__main__ import main as bench_main
-        return bench_main(args.suites)
-
-    p.set_defaults(func=run_bench)
+    from minidetra.benchmarks.__main__ import add_bench_parser
+    add_bench_parser(sub)
 
 
 def _add_ablate(sub: argparse._SubParsersAction) -> None:
@@ -233,6 +233,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MinidetraError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    except OSError as err:                              # e.g. an unreadable file or a full disk
-        print(f"error: {getattr(err, 'filename', None) or ''}: {err.strerror or err}", file=sys.stderr)
+    except OSError as err:                              # e.g. an unreadable file (writes raise WriteError)
+        where = f"{err.filename}: " if getattr(err, "filename", None) else ""
+        print(f"error: {where}{err.strerror or err}", file=sys.stderr)
         return 1

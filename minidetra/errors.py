@@ -5,10 +5,13 @@ Every such error derives from `MinidetraError`, and the command line catches the
 `Interrupted` command, prints the message as it is and exits with `Interrupted.exit_code` (130).
 
     MinidetraError
-      DataError        minidetra/data/io.py   a data file or folder: "<file>: <problem>"
-      TrainingError    minidetra/train.py     training cannot go on (non-finite loss, unusable run folder)
-      UsageError       here                   a command-line value out of its range
-      Interrupted      here                   Ctrl-C stopped a command; what was there before is kept
+      DataError        minidetra/data/io.py       a data file or folder: "<file>: <problem>"
+      CheckpointError  minidetra/checkpoint.py    a checkpoint that cannot be used: "<file>: <problem>"
+      WriteError       minidetra/atomic.py        a file that cannot be written (full disk): "<file>: ..."
+      TrainingError    minidetra/train.py         training cannot go on (non-finite loss, unusable run folder)
+      UsageError       here                       a command-line value out of its range
+      Interrupted      here                       Ctrl-C stopped a command; what was there before is kept
+        TrainingInterrupted  minidetra/train.py   ... a training, between two steps (also a TrainingError)
 
 This module imports nothing, so that the commands that need no torch (`check-data`, `generate-data`) can
 raise and catch these errors without loading it.

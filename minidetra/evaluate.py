@@ -24,14 +24,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 
 import torch
 
-from minidetra.checkpoint import CheckpointError, load_model
+from minidetra.atomic import write_text_atomic
+from minidetra.checkpoint import load_model
 from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.data.io import MANIFEST_NAME, DataError
 from minidetra.errors import UsageError
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.metrics import evaluate_blocks, format_table
@@ -91,6 +92,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tin
     """
     model, cfg, _ = load_model(checkpoint)
     dataset = SceneDataset(data_dir, split)
+    if len(dataset) == 0:
+        raise DataError(Path(data_dir) / MANIFEST_NAME, f"split '{split}' holds no scenes; nothing to evaluate")
     dataset.transform = scene_transform(cfg, dataset.world, rotate_deg)
     predictions, targets = predict_split(model, dataset, batch_size, progress)
     results = evaluate_blocks(predictions, targets, cfg, bootstrap=bootstrap, seed=bootstrap_seed)
@@ -108,15 +111,8 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tin
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
-    """`python -m minidetra evaluate`: exit 0 when done, 1 with a one-line `error: ...` on stderr otherwise."""
-    try:
-        return _run_evaluate(args)
-    except CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-
-
-def _run_evaluate(args: argparse.Namespace) -> int:
+    """`python -m minidetra evaluate`: exit 0 when done; a bad checkpoint, data folder or option raises a
+    `MinidetraError`, which `minidetra.cli.main` turns into one `error: ...` line and exit status 1."""
     if args.batch_size < 1:
         raise UsageError("--batch-size must be >= 1")
     if args.bootstrap < 0:
@@ -136,7 +132,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     print(f"({args.split} split of {args.data}, {time.perf_counter() - start:.1f} s)")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_text_atomic(args.json, json.dumps(results, indent=2) + "\n")
         print(f"wrote {args.json}")
     return 0
 

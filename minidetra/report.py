@@ -28,6 +28,8 @@ import re
 import sys
 from pathlib import Path
 
+from minidetra.atomic import write_text_atomic
+from minidetra.errors import MinidetraError
 from minidetra.metrics.evaluate import PERCENT_KEYS
 
 MARKER = re.compile(r"<!-- table: (?P<spec>[^>]*?) -->\n(?P<body>.*?)<!-- end table -->", re.S)
@@ -188,14 +190,16 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     stale = []
     for path in args.files:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
         new = refresh(text, path.parent)
         if new != text:
             stale.append(path)
             if not args.check:
-                tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(new)
-                tmp.replace(path)                          # atomic: never a half-written README
+                try:
+                    write_text_atomic(path, new)           # never a half-written README
+                except MinidetraError as err:              # e.g. a full disk: one line, the README as it was
+                    print(f"error: {err}", file=sys.stderr)
+                    return 1
     for path in stale:
         print(f"{path}: {'tables differ from their JSON' if args.check else 'tables refreshed'}")
     return 1 if (args.check and stale) else 0

@@ -21,7 +21,9 @@ the run stopped: the resumed steps produce the losses the uninterrupted run woul
 machine and thread count: float reductions are not bit-identical across thread counts).
 
 A non-finite loss term or gradient norm stops training with a `TrainingError` naming the step and the term;
-nothing after the last good checkpoint is saved.
+nothing after the last good checkpoint is saved. A checkpoint that cannot be written (a full disk) stops it too,
+with one line naming the file and the reason; the previous ``last.pt`` is kept. Every scene of the split is
+loaded and checked before step 1, so a bad scene stops the run before any step is spent.
 
 Differences from the paper: batch 4 and 2500 steps at `tiny` instead of batch 16 and 240k steps, on scenes
 rotated about the ego at random (`TrainConfig.augment_rotate`; the paper describes no augmentation); AdamW's weight
@@ -37,7 +39,6 @@ import json
 import math
 import os
 import signal
-import sys
 import threading
 import time
 from pathlib import Path
@@ -46,17 +47,18 @@ from typing import Any, Callable
 import torch
 from torch import nn
 
-from minidetra.checkpoint import CheckpointError, read_checkpoint, restore_training_state, save_checkpoint
+from minidetra.atomic import WriteError, failure_reason, write_text_atomic
+from minidetra.checkpoint import read_checkpoint, restore_training_state, save_checkpoint
 from minidetra.config import Config, TrainConfig, get_config, to_dict
 from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
-from minidetra.data.io import DataError
-from minidetra.errors import MinidetraError
+from minidetra.errors import Interrupted, MinidetraError, UsageError
 from minidetra.losses import total_loss
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.model.detra import DeTra
 
 LOG_NAME, LAST_NAME, CONFIG_NAME = "log.jsonl", "last.pt", "config.json"
+MAX_SEED = 2 ** 32 - 1   # batch_indices seeds torch with seed * 1_000_003 + epoch, which must fit in 64 bits
 
 
 class TrainingError(MinidetraError, RuntimeError):
@@ -118,13 +120,23 @@ class SceneCache:
     def __len__(self) -> int:
         return self.size
 
-    def scene(self, index: int, step: int, position: int) -> dict:
+    def load_all(self) -> None:
+        """Load (and so validate) every scene now: a bad scene file stops the run before step 1, not at the
+        step that first draws it. The scenes are cached as `scene` would cache them."""
+        for index in range(self.size):
+            self._load(index)
+
+    def _load(self, index: int) -> dict:
         if index not in self._scenes:
             raw = self.dataset[index]
             self._scenes[index] = raw if self.augment is not None else self.lane_graph(raw)
+        return self._scenes[index]
+
+    def scene(self, index: int, step: int, position: int) -> dict:
+        cached = self._load(index)
         if self.augment is None:
-            return self._scenes[index]
-        return self.lane_graph(self.augment(self._scenes[index], (self.seed, step, position)))
+            return cached
+        return self.lane_graph(self.augment(cached, (self.seed, step, position)))
 
     def batch(self, indices: list[int], step: int = 0) -> dict[str, Any]:
         return collate_scenes([self.scene(i, step, k) for k, i in enumerate(indices)])
@@ -170,8 +182,9 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
         return _train_loop(cfg, out, run, scenes, stop_after, progress, stop)
 
 
-class TrainingInterrupted(TrainingError):
-    """SIGINT or SIGTERM stopped training between two steps; the steps done are saved in last.pt."""
+class TrainingInterrupted(Interrupted, TrainingError):
+    """SIGINT or SIGTERM stopped training between two steps; the steps done are saved in last.pt. An `Interrupted`
+    (the command line prints the message as it is and exits 130) that is also a `TrainingError`."""
 
 
 LOCK_NAME = ".lock"
@@ -266,11 +279,25 @@ def _open_run(cfg: Config, out: Path, resume: bool) -> _Run:
                                 f"--config/--steps/--batch-size/--seed")
         start = restore_training_state(last, data, model, optimizer, scheduler)
     else:
-        (out / CONFIG_NAME).write_text(json.dumps(to_dict(cfg), indent=2))
+        write_text_atomic(out / CONFIG_NAME, json.dumps(to_dict(cfg), indent=2))
     log_path = out / LOG_NAME
-    old = [json.loads(line) for line in log_path.read_text().splitlines()] if resume and log_path.exists() else []
-    log_path.write_text("".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
+    old = _read_log(log_path) if resume and log_path.exists() else []
+    write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
     return _Run(model, optimizer, scheduler, start)
+
+
+def _read_log(path: Path) -> list[dict]:
+    """The records of a run's log. A last line cut short (a crash or a full disk while appending) is dropped: its
+    step came after the last checkpoint, which is written only after the step's record."""
+    lines = path.read_text().splitlines()
+    records = []
+    for number, line in enumerate(lines, 1):
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if number < len(lines):
+                raise TrainingError(f"{path}: line {number} is not a JSON record; the log is damaged") from None
+    return records
 
 
 def _training_scenes(cfg: Config, data_dir: str | Path, num_scenes: int | None) -> SceneCache:
@@ -283,6 +310,7 @@ def _training_scenes(cfg: Config, data_dir: str | Path, num_scenes: int | None) 
     scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), num_scenes, augment, tc.seed)
     if len(scenes) == 0:
         raise TrainingError(f"{data_dir}: the train split holds no scenes")
+    scenes.load_all()
     return scenes
 
 
@@ -320,9 +348,26 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
     running = None
     t0 = time.perf_counter()
     done = run.start   # steps whose update is applied
-    save = lambda path: save_checkpoint(path, run.model, cfg, done, run.optimizer, run.scheduler)   # noqa: E731
+    saved = run.start if last.is_file() else None   # the step last.pt holds
+
+    def stopped() -> str:
+        holds = f"{last} holds step {saved}" if saved is not None else "no checkpoint was saved"
+        return f"training stopped after step {done} ({holds})"
+
+    def save(path: Path) -> None:
+        """Checkpoint the steps done; a failed write (full disk) stops training, saying what last.pt holds."""
+        nonlocal saved
+        try:
+            save_checkpoint(path, run.model, cfg, done, run.optimizer, run.scheduler)
+        except WriteError as err:
+            raise TrainingError(f"{err}; {stopped()}") from None
+        if path == last:
+            saved = done
+
+    # the log unbuffered: a record is on disk once written, and a failed append raises once, here, not again
+    # when the file is closed
     with tqdm(total=tc.steps, initial=run.start, desc="train", unit="step", disable=not progress,
-              dynamic_ncols=True) as bar, (out / LOG_NAME).open("a") as log:
+              dynamic_ncols=True) as bar, (out / LOG_NAME).open("ab", buffering=0) as log:
         for step in range(run.start, end):
             if stop["signal"] is not None:
                 break
@@ -335,8 +380,13 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
             if done % tc.log_every == 0 or done == end or stop["signal"] is not None:
                 rec = _log_record(done, lr, grad_norm, time.perf_counter() - t0, terms)
                 records.append(rec)
-                log.write(json.dumps(rec) + "\n")
-                log.flush()
+                try:
+                    data = (json.dumps(rec) + "\n").encode()
+                    while data:
+                        data = data[log.write(data):]
+                except OSError as err:                      # a full disk: name the file, say what is kept
+                    raise TrainingError(f"{out / LOG_NAME}: cannot append to it ({failure_reason(err)}); "
+                                        f"{stopped()}") from None
             if done % tc.ckpt_every == 0:
                 save(out / f"ckpt_{done:06d}.pt")
                 save(last)
@@ -358,24 +408,16 @@ def config_from_args(args: argparse.Namespace) -> Config:
                if v is not None}
     for name, value in changes.items():
         if value < (0 if name == "seed" else 1):
-            raise TrainingError(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'seed' else '>= 1'}")
+            raise UsageError(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'seed' else '>= 1'}")
+    if changes.get("seed", 0) > MAX_SEED:
+        raise UsageError(f"--seed must be <= {MAX_SEED} (2**32 - 1)")
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)) if changes else cfg
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """`python -m minidetra train`: exit 0 when done, 130 after Ctrl-C / SIGTERM (the steps done are saved), 1 with
-    a one-line `error: ...` on stderr otherwise."""
-    try:
-        return _run_train(args)
-    except TrainingInterrupted as err:
-        print(str(err), file=sys.stderr)
-        return 130                                               # the shell's code for "stopped by a signal"
-    except (TrainingError, CheckpointError, DataError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-
-
-def _run_train(args: argparse.Namespace) -> int:
+    """`python -m minidetra train`: exit 0 when done. Ctrl-C / SIGTERM raise `TrainingInterrupted` (the steps done
+    are saved) and every other problem a `MinidetraError`; `minidetra.cli.main` turns them into one line on stderr
+    and exit status 130 or 1."""
     cfg = config_from_args(args)
     if args.resume and (Path(args.out) / LAST_NAME).is_file():
         stored = read_checkpoint(Path(args.out) / LAST_NAME)["config"]

@@ -1,12 +1,15 @@
-"""Checkpoints: an exact round trip, and one-line errors for corrupt, mismatched and wrong-version files."""
+"""Checkpoints: an exact round trip, one-line errors for corrupt, hostile, malformed, mismatched and
+wrong-version files, and a full disk that keeps the previous checkpoint."""
 import dataclasses as dc
 
 import pytest
 import torch
 
+from full_disk import NO_SPACE, fill_disk, leftovers
 from minidetra.checkpoint import (CHECKPOINT_FORMAT, CheckpointError, load_model, read_checkpoint,
                                   restore_training_state, save_checkpoint)
 from minidetra.config import tiny, to_dict
+from minidetra.errors import MinidetraError
 from minidetra.data.dataset import collate_scenes
 from minidetra.data.handmade import handmade_scene
 from minidetra.map.lane_graph import LaneGraphTransform
@@ -75,7 +78,7 @@ def test_missing_and_corrupt_files(tmp_path, saved):
     garbage.write_bytes(b"this is not a checkpoint")
     with pytest.raises(CheckpointError) as err:
         load_model(garbage)
-    assert "garbage.pt" in one_line(err) and "not a readable checkpoint" in one_line(err)
+    assert "garbage.pt" in one_line(err) and "not a minidetra checkpoint" in one_line(err)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(saved[0].read_bytes()[:5000])
     with pytest.raises(CheckpointError) as err:
@@ -123,3 +126,104 @@ def test_config_that_does_not_match_the_weights(tmp_path, saved):
     with pytest.raises(CheckpointError) as err:
         load_model(unknown)
     assert "unknown.pt" in one_line(err) and "no_such_field" in one_line(err)
+
+
+def test_checkpoint_error_is_a_minidetra_error():
+    """Caught once, by the command line's `main` (and still a RuntimeError, as before)."""
+    assert issubclass(CheckpointError, MinidetraError) and issubclass(CheckpointError, RuntimeError)
+
+
+class _RunsCode:
+    """A pickled object whose loading would run code (here: create a file)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def test_hostile_files_are_not_minidetra_checkpoints(tmp_path):
+    """Random bytes and files holding Python objects are "not a minidetra checkpoint" -- without torch's advice to
+    load them with weights_only=False (which would run the file's code), and without running anything."""
+    marker = tmp_path / "code_ran"
+    files = {"objects.pt": {"model": _RunsCode(marker)}, "module.pt": torch.nn.Linear(2, 2)}
+    for name, obj in files.items():
+        torch.save(obj, tmp_path / name)
+    (tmp_path / "random.pt").write_bytes(bytes(range(256)) * 4)
+    for name in (*files, "random.pt"):
+        with pytest.raises(CheckpointError) as err:
+            load_model(tmp_path / name)
+        msg = one_line(err)
+        assert msg.startswith(f"{tmp_path / name}: not a minidetra checkpoint"), msg
+        assert "weights_only" not in msg and "KeyError" not in msg, msg
+    assert not marker.exists()
+
+
+def _edited(tmp_path, saved, name, edit):
+    data = torch.load(saved[0], weights_only=True)
+    edit(data)
+    path = tmp_path / name
+    torch.save(data, path)
+    return path
+
+
+@pytest.mark.parametrize("name, edit, words", [
+    ("int_model.pt", lambda d: d.update(model=3), ("'model' is 3, not a dict of named tensors",)),
+    ("nan.pt", lambda d: next(v for v in d["model"].values() if v.is_floating_point()).fill_(float("nan")),
+     ("NaN", "weights")),
+    ("negative_step.pt", lambda d: d.update(step=-5), ("'step' is -5",)),
+    ("rng_string.pt", lambda d: d.update(rng="abc"), ("'rng' is 'abc'",)),
+    ("rng_entry.pt", lambda d: d.update(rng={"torch": "abc"}), ("'rng'",)),
+])
+def test_malformed_entries_are_one_line(tmp_path, saved, name, edit, words):
+    """Each used to load: a traceback later (an int as the weights), a silent skip (an rng string), NaN outputs, or
+    a resume from step -5."""
+    path = _edited(tmp_path, saved, name, edit)
+    with pytest.raises(CheckpointError) as err:
+        data = read_checkpoint(path)
+        load_model(path)
+        model, cfg = saved[2], saved[1]
+        opt = build_optimizer(model, cfg.train)
+        restore_training_state(path, data, model, opt, cosine_schedule(opt, 10))
+    msg = one_line(err)
+    assert msg.startswith(f"{path}: ") and all(w in msg for w in words), msg
+
+
+def _partial_write_then_runtime_error(obj, f, *args, **kwargs):
+    """torch.save on a full disk: some bytes reach the file, then its C++ writer raises a RuntimeError."""
+    if isinstance(f, (str, bytes)) or hasattr(f, "__fspath__"):
+        with open(f, "wb") as out:
+            out.write(b"PK\x03\x04 partial")
+    else:
+        f.write(b"PK\x03\x04 partial")
+    raise RuntimeError("[enforce fail at inline_container.cc:595] . PytorchStreamWriter failed writing file "
+                       "data/3: file write failed")
+
+
+def test_a_failed_save_keeps_the_previous_checkpoint(saved, monkeypatch):
+    """The RuntimeError torch raises on a full disk used to escape as a traceback, leaving a partial .tmp."""
+    path, cfg, model, opt, sched = saved
+    before = path.read_bytes()
+    monkeypatch.setattr(torch, "save", _partial_write_then_runtime_error)
+    with pytest.raises(MinidetraError) as err:
+        save_checkpoint(path, model, cfg, 8, opt, sched)
+    msg = one_line(err)
+    assert msg.startswith(f"{path}: cannot write it") and "file write failed" in msg and "enforce" not in msg
+    assert "previous file is kept" in msg
+    assert path.read_bytes() == before and leftovers(path.parent) == []
+
+
+def test_a_full_disk_names_the_reason(saved, monkeypatch):
+    """With the real torch.save: the system's reason ("No space left on device") reaches the message."""
+    path, cfg, model, opt, sched = saved
+    before = path.read_bytes()
+    fill_disk(monkeypatch, limit=20_000)
+    with pytest.raises(MinidetraError) as err:
+        save_checkpoint(path, model, cfg, 8, opt, sched)
+    assert one_line(err) == f"{path}: cannot write it ({NO_SPACE}); the previous file is kept"
+    with pytest.raises(MinidetraError) as err:
+        save_checkpoint(path.with_name("new.pt"), model, cfg, 8)      # export_weights' call
+    assert "no partial file is left" in one_line(err)
+    assert path.read_bytes() == before and leftovers(path.parent) == []
+    assert not path.with_name("new.pt").exists()

@@ -146,3 +146,67 @@ def test_overwrite_interrupted_leaves_the_old_split_and_foreign_files_alone(tmp_
     assert main(["generate-data", "--split", "val", "--scenes", "2", "--seed", "8", "--out", str(out),
                  "--overwrite"]) == 1
     assert "does not list" in capsys.readouterr().err and stranger.read_bytes() == b"someone else's file"
+
+
+def _error_lines(stderr: str) -> list[str]:
+    """stderr without the progress bar; a traceback fails the test."""
+    assert "Traceback" not in stderr, stderr
+    return [line for line in stderr.splitlines() if line.startswith("error:")]
+
+
+def test_generate_data_on_a_full_disk_names_the_scene_and_keeps_the_split(tmp_path: Path, capsys,
+                                                                           monkeypatch) -> None:
+    """The disk fills while the second scene is written (`np.lib.format.write_array` raises ENOSPC after a few
+    bytes): one line naming that scene file and the reason (it used to be "error: : No space left on device"),
+    the old split and manifest as they were, no temporary file or folder left."""
+    import errno
+
+    import numpy as np
+
+    from full_disk import NO_SPACE
+
+    out = tmp_path / "gen"
+    assert main(["generate-data", "--split", "val", "--scenes", "2", "--seed", "6", "--out", str(out)]) == 0
+    old = {p.name: p.read_bytes() for p in (out / "val").iterdir()}
+    old_manifest = (out / MANIFEST_NAME).read_bytes()
+    real, calls = np.lib.format.write_array, {"n": 0}
+
+    def disk_fills_in_the_second_scene(fp, array, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 30:                              # a scene has 25 arrays
+            fp.write(b"\x93NUMPY\x01")
+            raise OSError(errno.ENOSPC, NO_SPACE)
+        return real(fp, array, *args, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "write_array", disk_fills_in_the_second_scene)
+    capsys.readouterr()
+    assert main(["generate-data", "--split", "val", "--scenes", "3", "--seed", "7", "--out", str(out),
+                 "--overwrite"]) == 1
+    assert _error_lines(capsys.readouterr().err) == [
+        f"error: {out / 'val' / 'scene_00001.npz'}: cannot write it ({NO_SPACE}); {out / 'val'} and "
+        f"{out / MANIFEST_NAME} are as they were"]
+    assert {p.name: p.read_bytes() for p in (out / "val").iterdir()} == old
+    assert (out / MANIFEST_NAME).read_bytes() == old_manifest
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "val"]
+
+
+def test_generate_data_whose_manifest_cannot_be_written_keeps_the_old_split(tmp_path: Path, capsys,
+                                                                             monkeypatch) -> None:
+    """The new scenes fit but the manifest does not: the old scenes must not have been replaced already (they
+    were: check-data then failed on every checksum)."""
+    from full_disk import NO_SPACE, fill_disk, leftovers
+
+    out = tmp_path / "gen"
+    assert main(["generate-data", "--split", "val", "--scenes", "2", "--seed", "6", "--out", str(out)]) == 0
+    old = {p.name: p.read_bytes() for p in (out / "val").iterdir()}
+    old_manifest = (out / MANIFEST_NAME).read_bytes()
+    fill_disk(monkeypatch, limit=100, match=lambda name: name.endswith(MANIFEST_NAME + ".tmp"))
+    capsys.readouterr()
+    assert main(["generate-data", "--split", "val", "--scenes", "2", "--seed", "7", "--out", str(out),
+                 "--overwrite"]) == 1
+    lines = _error_lines(capsys.readouterr().err)
+    assert len(lines) == 1 and lines[0].startswith(f"error: {out / MANIFEST_NAME}: cannot write it ({NO_SPACE})")
+    assert {p.name: p.read_bytes() for p in (out / "val").iterdir()} == old
+    assert (out / MANIFEST_NAME).read_bytes() == old_manifest and leftovers(out) == []
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST_NAME, "val"]
+    assert main(["check-data", str(out)]) == 0

@@ -1,6 +1,7 @@
 """Scene files and manifests: round trips, every corruption case, seeds, and regenerating bundled scenes."""
 from __future__ import annotations
 
+import errno
 import json
 import shutil
 import zipfile
@@ -9,10 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from full_disk import NO_SPACE, fill_disk, leftovers
 from minidetra.data.handmade import handmade_scene, write_handmade_data
 from minidetra.data.io import (DataError, MANIFEST_NAME, check_data, file_sha256, load_scene, manifest_world,
                                read_manifest, save_scene, scene_seed, validate_scene, write_manifest)
 from minidetra.data.schema import FORMAT_VERSION, SCENE_ARRAYS
+from minidetra.errors import MinidetraError
 
 DATA_TINY = Path(__file__).resolve().parents[1] / "data_tiny"
 
@@ -103,7 +106,8 @@ def test_not_an_archive(tmp_path: Path) -> None:
     path.write_bytes(b"hello, not a scene at all")
     with pytest.raises(DataError) as err:
         load_scene(path)
-    _assert_one_line_error(err, path, "corrupt")
+    _assert_one_line_error(err, path, "not a minidetra scene", "corrupt")
+    assert "pickle" not in str(err.value)                      # numpy's advice (allow_pickle) is not ours
 
 
 def test_pickled_arrays_are_refused(tmp_path: Path) -> None:
@@ -112,7 +116,27 @@ def test_pickled_arrays_are_refused(tmp_path: Path) -> None:
     path = _raw_save(tmp_path / "pickle.npz", scene)
     with pytest.raises(DataError) as err:
         load_scene(path)
-    _assert_one_line_error(err, path, "corrupt")
+    _assert_one_line_error(err, path, "not a minidetra scene", "'points'", "Python objects")
+    assert "allow_pickle" not in str(err.value)                # never advise loading it with pickles on
+
+
+def test_a_header_declaring_an_absurd_shape_is_refused_unread(tmp_path: Path) -> None:
+    """A few bytes of `.npy` header can declare 10^10 x 4 points (160 GB): the declared size is capped before
+    numpy allocates anything (it used to raise numpy's _ArrayMemoryError)."""
+    path = tmp_path / "huge.npz"
+    scene = handmade_scene(2)
+    with zipfile.ZipFile(path, "w") as zf:
+        for key, arr in scene.items():
+            with zf.open(key + ".npy", "w") as member:
+                if key == "points":
+                    np.lib.format.write_array_header_1_0(
+                        member, {"descr": "<f4", "fortran_order": False, "shape": (10 ** 10, 4)})
+                    member.write(b"\0" * 64)
+                else:
+                    np.lib.format.write_array(member, arr)
+    with pytest.raises(DataError) as err:
+        load_scene(path)
+    _assert_one_line_error(err, path, "'points'", "(10000000000, 4)", "MiB")
 
 
 def _broken(kind: str) -> tuple[dict, tuple[str, ...]]:
@@ -158,6 +182,10 @@ def _broken(kind: str) -> tuple[dict, tuple[str, ...]]:
         scene["futures"] = scene["futures"].copy()
         scene["futures"][1, 3, 0] = np.nan
         return scene, ("futures", "NaN")
+    if kind == "absurd value":                     # finite, but its square is inf in float32
+        scene["boxes"] = scene["boxes"].copy()
+        scene["boxes"][0, 2] = 3e38
+        return scene, ("'boxes'", "3e+38", "beyond")
     if kind == "repeated id":
         scene["object_id"] = np.array([4, 4, 5], np.int32)
         return scene, ("object_id",)
@@ -169,7 +197,7 @@ def _broken(kind: str) -> tuple[dict, tuple[str, ...]]:
 
 BROKEN = ["missing array", "unexpected array", "wrong dtype", "wrong ndim", "wrong width", "inconsistent N",
           "wrong H", "bad version", "lane offsets", "successor out of range", "neighbour out of range",
-          "behaviour out of range", "nan", "repeated id", "unsorted points"]
+          "behaviour out of range", "nan", "absurd value", "repeated id", "unsorted points"]
 
 
 @pytest.mark.parametrize("kind", BROKEN)
@@ -224,6 +252,83 @@ def test_manifest_round_trip_and_errors(tmp_path: Path) -> None:
         read_manifest(tmp_path / "elsewhere")
 
 
+def test_manifest_values_must_have_their_json_types(tmp_path: Path) -> None:
+    """ "1" and true are not version 1 (they read "version 1; this code reads version 1" or passed), and a world
+    setting "5" is not the number 5 (it later failed as "H = 5, expected 5")."""
+    root = write_handmade_data(tmp_path / "d", {"val": 1})
+    manifest = json.loads((root / MANIFEST_NAME).read_text())
+
+    def message(edit) -> str:
+        bad = json.loads(json.dumps(manifest))
+        edit(bad)
+        (root / MANIFEST_NAME).write_text(json.dumps(bad))
+        with pytest.raises(DataError) as err:
+            read_manifest(root)
+        _assert_one_line_error(err, root / MANIFEST_NAME)
+        return str(err.value)
+
+    assert "format_version is '1' (a string), not an integer" in message(lambda m: m.update(format_version="1"))
+    assert "format_version is True (a boolean)" in message(lambda m: m.update(format_version=True))
+    msg = message(lambda m: m["generator"]["world"].update(num_sweeps="5"))
+    assert "world.num_sweeps is '5', a string; expected an integer" in msg
+    assert "bad base_seed" in message(lambda m: m["splits"]["val"].update(base_seed=False))
+
+
+def test_a_deeply_nested_manifest_is_one_line(tmp_path: Path) -> None:
+    (tmp_path / MANIFEST_NAME).write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(DataError) as err:                    # was a RecursionError traceback
+        read_manifest(tmp_path)
+    _assert_one_line_error(err, tmp_path / MANIFEST_NAME, "nested too deeply")
+
+
+# --------------------------------------------------------------------------------------------------------
+# A full disk: one line naming the file, the previous file kept, no temporary file left
+# --------------------------------------------------------------------------------------------------------
+def _assert_write_failed(err: pytest.ExceptionInfo, path: Path) -> None:
+    _assert_one_line_error(err, path, "cannot write it", NO_SPACE)
+
+
+def test_a_full_disk_keeps_the_previous_scene(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = tmp_path / "scene.npz"
+    save_scene(path, handmade_scene(2))
+    before = path.read_bytes()
+    fill_disk(monkeypatch, limit=1000)
+    with pytest.raises(MinidetraError) as err:                  # was an OSError naming no file
+        save_scene(path, handmade_scene(3))
+    _assert_write_failed(err, path)
+    assert "previous file is kept" in str(err.value)
+    assert path.read_bytes() == before and leftovers(tmp_path) == []
+
+
+def test_a_failing_array_write_leaves_no_partial_scene(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    real = np.lib.format.write_array
+
+    def write_then_fail(fp, array, *args, **kwargs):
+        if array.ndim == 2 and array.shape[1] == 4:             # the points: a few bytes, then the disk is full
+            fp.write(b"\x93NUMPY")
+            raise OSError(errno.ENOSPC, NO_SPACE)
+        return real(fp, array, *args, **kwargs)
+
+    monkeypatch.setattr(np.lib.format, "write_array", write_then_fail)
+    with pytest.raises(MinidetraError) as err:
+        save_scene(tmp_path / "new.npz", handmade_scene(1))
+    _assert_write_failed(err, tmp_path / "new.npz")
+    assert "no partial file is left" in str(err.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_full_disk_keeps_the_previous_manifest(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    root = write_handmade_data(tmp_path / "d", {"val": 2})
+    before = (root / MANIFEST_NAME).read_bytes()
+    manifest = read_manifest(root)
+    manifest["splits"]["val"]["base_seed"] = 0
+    fill_disk(monkeypatch, limit=100)
+    with pytest.raises(MinidetraError) as err:
+        write_manifest(root, manifest)
+    _assert_write_failed(err, root / MANIFEST_NAME)
+    assert (root / MANIFEST_NAME).read_bytes() == before and leftovers(root) == []
+
+
 # --------------------------------------------------------------------------------------------------------
 @pytest.fixture
 def folder(tmp_path: Path) -> Path:
@@ -255,6 +360,25 @@ def test_check_data_missing_and_unlisted(folder: Path) -> None:
         check_data(folder)
     _assert_one_line_error(err, extra, "not listed")
     extra.unlink()
+    upper = folder / "val" / "scene_00004.NPZ"                # any letter case is a scene file
+    shutil.copy(folder / "val" / "scene_00000.npz", upper)
+    with pytest.raises(DataError) as err:
+        check_data(folder)
+    _assert_one_line_error(err, upper, "not listed")
+    upper.unlink()
+    tmp = folder / "val" / "scene_00001.npz.tmp"             # left by an interrupted write
+    tmp.write_bytes(b"half a scene")
+    with pytest.raises(DataError) as err:
+        check_data(folder)
+    _assert_one_line_error(err, tmp, "temporary file")
+    tmp.unlink()
+    killed = folder / ".val.generating-123"                  # a generate-data killed before its clean-up
+    killed.mkdir()
+    shutil.copy(folder / "val" / "scene_00000.npz", killed / "scene_00000.npz")
+    with pytest.raises(DataError) as err:
+        check_data(folder)
+    _assert_one_line_error(err, killed, "interrupted generate-data")
+    shutil.rmtree(killed)
     (folder / "train" / "scene_00001.npz").unlink()
     with pytest.raises(DataError) as err:
         check_data(folder)

@@ -390,6 +390,10 @@ def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
     assert trained == [(5, 0), (7, 0), (5, 1)]
     assert json.loads((tmp_path / "full" / "seed0" / "eval.json").read_text())["steps"] == 7
     assert not list(tmp_path.glob("full/seed*/*.pt"))                             # weights removed by default
+    monkeypatch.setattr(ablations, "format_markdown", lambda results: "")
+    partial = ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, seeds=(0, 1), collect=True)
+    assert trained == [(5, 0), (7, 0), (5, 1)]                                    # --collect trains nothing
+    assert [row["seed"] for row in partial["variants"]] == [0] and partial["missing"] == ["full seed 1"]
 
 
 def test_an_interrupted_ablation_run_resumes_exactly(tmp_path, monkeypatch):
@@ -442,6 +446,14 @@ def test_ablation_order_runs_the_noise_floor_first(tmp_path, monkeypatch):
                             variant_seeds=2)
     assert order == [("full", 0), ("full", 1), ("full", 2), ("no_refine", 0), ("one_block", 0),
                      ("no_refine", 1), ("one_block", 1)]
+    from minidetra.ablations import job_key, same_job
+    key = job_key(("full", 3, str(tmp_path), "data_tiny", "data_tiny", 2, False, 0, "val"))
+    older = json.loads(json.dumps(key))
+    del older["config"]["train"]["grad_clip"]                  # a record from before a field was added
+    assert same_job(older, key) and same_job(key, key)
+    assert not same_job({**key, "steps": 4}, key) and not same_job(None, key)
+    older["config"]["train"]["no_such_field"] = 1              # a field this version does not know
+    assert not same_job(older, key)
     with pytest.raises(ValueError, match="variant_seeds"):
         ablations.run_ablations(tmp_path, 3, ("full",), jobs=1, seeds=(0,), variant_seeds=2)
 

@@ -216,3 +216,148 @@ def test_a_second_training_into_a_busy_run_folder_is_refused(tmp_path):
         holder.wait()
     train(cfg, run, DATA, num_scenes=2, progress=False)      # its process is gone: the stale lock is taken over
     assert read_checkpoint(run / LAST_NAME)["step"] == 2 and not (run / ".lock").exists()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# one-line errors through the command line (issue 11, defects 8 and 9; issue 12, item 4)
+# ------------------------------------------------------------------------------------------------------------
+def _error_lines(stderr):
+    """stderr without the progress bar; a traceback fails the test."""
+    assert "Traceback" not in stderr, stderr
+    return [line for line in stderr.splitlines() if line.startswith("error:")]
+
+
+def test_an_interruption_goes_through_the_cli_as_exit_130(tmp_path, capsys, monkeypatch):
+    """`TrainingInterrupted` is an `Interrupted` (and a `TrainingError`): `cli.main` alone prints it and exits 130."""
+    from minidetra.errors import Interrupted
+    from minidetra.train import TrainingInterrupted
+
+    assert issubclass(TrainingInterrupted, Interrupted) and issubclass(TrainingInterrupted, TrainingError)
+    message = f"interrupted at step 4 of 6 (SIGINT); {tmp_path / LAST_NAME} holds it: resume with --resume"
+
+    def interrupted(*args, **kwargs):
+        raise TrainingInterrupted(message)
+
+    monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=2))
+    monkeypatch.setattr(train_mod, "train", interrupted)
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path), "--data", str(DATA)]) == 130
+    assert capsys.readouterr().err == message + "\n"
+
+
+def test_a_seed_that_would_overflow_is_refused(tmp_path, capsys, monkeypatch):
+    """`batch_indices` seeds torch with seed * 1_000_003 + epoch; --seed 18446744073709 overflowed it at step 1."""
+    monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=2))
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "run"), "--data", str(DATA), "--steps", "2",
+                 "--seed", "18446744073709"]) == 1
+    assert _error_lines(capsys.readouterr().err) == [f"error: --seed must be <= {2 ** 32 - 1} (2**32 - 1)"]
+    assert not (tmp_path / "run").exists()
+
+
+def _torch_save_fails_from_call(n):
+    """torch.save that works n - 1 times, then fails as on a full disk: a few bytes, then torch's RuntimeError."""
+    real, calls = torch.save, {"n": 0}
+
+    def save(obj, f, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] < n:
+            return real(obj, f, *args, **kwargs)
+        if isinstance(f, (str, Path)):                   # (the code before wrote by file name)
+            Path(f).write_bytes(b"PK\x03\x04 partial")
+        else:
+            f.write(b"PK\x03\x04 partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:595] . PytorchStreamWriter failed writing file "
+                           "data/3: file write failed")
+    return save
+
+
+def test_a_checkpoint_that_cannot_be_written_stops_training_and_keeps_last_pt(tmp_path, capsys, monkeypatch):
+    """Step 2's checkpoint hits a full disk: one line naming the file and saying what last.pt holds, exit 1 (it was
+    a RuntimeError traceback and a partial .tmp); last.pt still holds step 1."""
+    monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=3, ckpt_every=1))
+    monkeypatch.setattr(torch, "save", _torch_save_fails_from_call(3))    # ckpt_000001, last.pt, then ckpt_000002
+    run = tmp_path / "run"
+    assert main(["train", "--config", "tiny", "--out", str(run), "--data", str(DATA), "--batch-size", "1"]) == 1
+    assert _error_lines(capsys.readouterr().err) == [
+        f"error: {run / 'ckpt_000002.pt'}: cannot write it (PytorchStreamWriter failed writing file data/3: file write "
+        f"failed); no partial file is left; training stopped after step 2 ({run / LAST_NAME} holds step 1)"]
+    assert read_checkpoint(run / LAST_NAME)["step"] == 1
+    assert sorted(p.name for p in run.iterdir()) == ["ckpt_000001.pt", "config.json", LAST_NAME, LOG_NAME]
+
+
+def _data_copy(dst, scenes):
+    """The first `scenes` train scenes of data_tiny, with a manifest that lists just those."""
+    import shutil
+
+    from minidetra.data.io import MANIFEST_NAME, read_manifest
+
+    manifest = read_manifest(DATA)
+    manifest["splits"] = {"train": manifest["splits"]["train"]}
+    entry = manifest["splits"]["train"]
+    entry["files"] = entry["files"][:scenes]
+    entry["num_scenes"] = scenes
+    (dst / "train").mkdir(parents=True)
+    for item in entry["files"]:
+        shutil.copy(DATA / "train" / item["name"], dst / "train" / item["name"])
+    (dst / MANIFEST_NAME).write_text(json.dumps(manifest))
+    return dst
+
+
+def test_a_corrupt_scene_stops_training_before_step_1(tmp_path):
+    """The scene that step 3 draws is truncated: the run stops before any step is spent (it used to fail at step 3,
+    after two steps were logged)."""
+    from minidetra.data.io import DataError
+
+    cfg = small_config(steps=4, batch_size=1)
+    data = _data_copy(tmp_path / "data", 4)
+    victim = data / "train" / f"scene_{batch_indices(2, 4, 1, cfg.train.seed)[0]:05d}.npz"
+    victim.write_bytes(victim.read_bytes()[:1000])
+    with pytest.raises(DataError, match=f"{victim.name}: .*corrupt or truncated"):
+        train(cfg, tmp_path / "run", data, progress=False)
+    assert sorted(p.name for p in (tmp_path / "run").iterdir()) == []
+
+
+def _checkpoint_and_data(tmp_path, splits):
+    from minidetra.checkpoint import save_checkpoint
+    from minidetra.data.handmade import write_handmade_data
+    from minidetra.model.detra import DeTra
+
+    cfg = small_config(steps=1)
+    torch.manual_seed(0)
+    ckpt = tmp_path / "model.pt"
+    save_checkpoint(ckpt, DeTra(cfg.model), cfg, 0)
+    return ckpt, write_handmade_data(tmp_path / "data", splits)
+
+
+def test_evaluate_on_an_empty_split_is_one_line(tmp_path, capsys):
+    """It was a ValueError traceback from the metrics ("no blocks to evaluate")."""
+    ckpt, data = _checkpoint_and_data(tmp_path, {"train": 1, "val": 0})
+    assert main(["evaluate", "--checkpoint", str(ckpt), "--data", str(data), "--split", "val", "--bootstrap", "0"]) == 1
+    assert _error_lines(capsys.readouterr().err) == [
+        f"error: {data / 'manifest.json'}: split 'val' holds no scenes; nothing to evaluate"]
+
+
+def test_evaluate_json_on_a_full_disk_keeps_the_previous_file(tmp_path, capsys, monkeypatch):
+    from full_disk import NO_SPACE, fill_disk, leftovers
+
+    ckpt, data = _checkpoint_and_data(tmp_path, {"val": 1})
+    out_json = tmp_path / "metrics.json"
+    out_json.write_text('{"old": true}\n')
+    fill_disk(monkeypatch, limit=100, match=lambda name: "metrics.json" in name)
+    assert main(["evaluate", "--checkpoint", str(ckpt), "--data", str(data), "--bootstrap", "0",
+                 "--json", str(out_json)]) == 1
+    assert _error_lines(capsys.readouterr().err) == [
+        f"error: {out_json}: cannot write it ({NO_SPACE}); the previous file is kept"]
+    assert out_json.read_text() == '{"old": true}\n' and leftovers(tmp_path) == []
+
+
+def test_a_log_that_cannot_be_appended_to_stops_training_with_one_line(tmp_path, monkeypatch):
+    """A full disk while log.jsonl grows: one line naming it (it was an OSError naming no file)."""
+    from full_disk import NO_SPACE, fill_disk
+
+    run = tmp_path / "run"
+    fill_disk(monkeypatch, limit=64, match=lambda name: name.endswith(LOG_NAME))
+    with pytest.raises(TrainingError) as err:
+        train(small_config(steps=2), run, DATA, num_scenes=2, progress=False)
+    assert str(err.value) == (f"{run / LOG_NAME}: cannot append to it ({NO_SPACE}); training stopped after step 1 "
+                              f"(no checkpoint was saved)")
+    assert not (run / ".lock").exists()

@@ -74,3 +74,9 @@ def float32_angles(angles: np.ndarray) -> np.ndarray:
 
 FIXED_SIZES = {"H": 5, "Tf": 10}
 
+# What a scene file may declare, checked before anything is read: a damaged or hostile file cannot make the
+# loader allocate gigabytes (a 1 MB archive can declare 60 M points), nor carry values that overflow float32
+# arithmetic later (3e38 squared is inf: training would stop with "NaN" blaming the model, not the data).
+MAX_SCENE_BYTES = 64 * 2 ** 20        # all arrays together; a toy scene holds about 0.25 MB
+MAX_ABS_VALUE = 1.0e4                 # every float (metres, seconds, radians, m/s); the toy world is 300 m wide
+
