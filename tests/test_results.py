@@ -483,3 +483,23 @@ def test_multi_seed_table_gives_mean_spread_and_marks_only_differences_beyond_th
     assert "| 82.0 ± 2.0 |" in line["full"] and "| 71.0 ± 1.0 * |" in line["no_refine"]
     assert "| 80.0 ± 1.0 |" in line["one_block"] and "*" not in line["one_block"]
     assert "| full (seed 2) |" in table                                         # and a row per run
+
+
+def test_long_ablation_state_is_what_its_command_collects():
+    """results/ablations_1500.json (`ablate ... --collect`): every row was made for the job its command names,
+    rows and missing runs together are that command's work in its order, and the markdown is the JSON's."""
+    from minidetra.ablations import format_markdown, job_key, same_job, summarize
+
+    results = json.loads((ROOT / "results" / "ablations_1500.json").read_text())
+    seeds, k = results["seeds"], results["variant_seeds"]
+    work = [("full", s) for s in seeds] + [(n, s) for s in seeds[:k] for n in DEFAULT_VARIANTS if n != "full"]
+    finished = [(row["name"], row["seed"]) for row in results["variants"]]
+    missing = [tuple(m.rsplit(" seed ", 1)) for m in results["missing"]]
+    assert sorted(finished + [(n, int(s)) for n, s in missing]) == sorted(work)
+    assert finished == [job for job in work if job in finished]                   # the command's order
+    for row in results["variants"]:
+        job = (row["name"], results["steps"], "unused", results["data"], results["val_data"], 2, False,
+               row["seed"], results["split"])
+        assert same_job(row["job"], job_key(job)), row["name"]
+    assert json.loads(json.dumps(summarize(results["variants"]))) == results["summary"]
+    assert (ROOT / "results" / "ablations_1500.md").read_text() == format_markdown(results)
