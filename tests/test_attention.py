@@ -40,6 +40,7 @@ def block_mask(kind: str, N: int, F: int, T: int, query_valid: torch.Tensor) -> 
     return mask.expand(query_valid.shape[0], -1, -1)
 
 
+@pytest.mark.assignment("factorized_attention")
 @pytest.mark.parametrize("cls,kind", [(TimeSelfAttention, "time"), (ModeSelfAttention, "mode"),
                                       (ObjectSelfAttention, "object")])
 def test_factorized_attention_equals_masked_joint_attention(cls, kind):
@@ -64,6 +65,7 @@ def test_factorized_attention_equals_masked_joint_attention(cls, kind):
     assert not torch.allclose(out, layer.residual(Q, full.view(B, N, F, T, d)), atol=1e-3)
 
 
+@pytest.mark.assignment("factorized_attention")
 def test_object_attention_ignores_padded_objects():
     torch.manual_seed(1)
     layer = ObjectSelfAttention(16, 2, ffn_mult=2).eval()
@@ -97,6 +99,7 @@ def brute_force_knn(query_xy, token_xy, token_valid, k):
     return out
 
 
+@pytest.mark.assignment("knn_map_attention")
 @pytest.mark.parametrize("M,k,valid_fraction", [(12, 4, 0.7), (3, 5, 1.0), (10, 4, 0.15), (6, 4, 0.0)])
 def test_knn_matches_brute_force(M, k, valid_fraction):
     g = torch.Generator().manual_seed(M * 10 + k)
@@ -144,7 +147,7 @@ def test_deformable_sampling_points_follow_the_object_frame():
     torch.testing.assert_close(w_b.sum((-1, -2)), torch.ones(1, 1, cfg.heads))
 
 
-@pytest.mark.parametrize("mode", ["knn", "global"])
+@pytest.mark.parametrize("mode", [pytest.param("knn", marks=pytest.mark.assignment("knn_map_attention")), "global"])
 def test_only_three_time_steps_read_the_map(mode):
     torch.manual_seed(4)
     cfg = small_cfg()
@@ -161,7 +164,7 @@ def test_only_three_time_steps_read_the_map(mode):
     assert (out2[:, :, :, steps] - out[:, :, :, steps]).abs().amax(-1).gt(1e-4).all()
 
 
-@pytest.mark.parametrize("mode", ["knn", "global"])
+@pytest.mark.parametrize("mode", [pytest.param("knn", marks=pytest.mark.assignment("knn_map_attention")), "global"])
 def test_padded_map_tokens_change_nothing(mode):
     torch.manual_seed(5)
     cfg = small_cfg()
@@ -176,6 +179,7 @@ def test_padded_map_tokens_change_nothing(mode):
     torch.testing.assert_close(out, out2)
 
 
+@pytest.mark.assignment("knn_map_attention")
 def test_map_knn_with_k_at_least_m_equals_global():
     torch.manual_seed(6)
     cfg = small_cfg(map_neighbours=50)

@@ -45,6 +45,7 @@ def test_corners_are_counter_clockwise_and_start_front_left():
     assert math.isclose(polygon(box).area, 8.0)
 
 
+@pytest.mark.assignment("rotated_iou")
 def test_iou_and_giou_match_shapely_on_random_pairs():
     a, b = random_boxes(200, seed=0), random_boxes(200, seed=1)
     ref = np.array([shapely_iou_giou(x, y) for x, y in zip(a, b)])         # (200, 2)
@@ -85,6 +86,7 @@ def test_giou_matches_shapely_on_near_coincident_flipped_and_corner_sharing_pair
     torch.testing.assert_close(g.double(), torch.ones(60, dtype=torch.float64), atol=atol, rtol=0)
 
 
+@pytest.mark.assignment("rotated_iou")
 @pytest.mark.parametrize("a, b, expected", [
     ((1.0, 2.0, 4.0, 2.0, 0.3), (1.0, 2.0, 4.0, 2.0, 0.3), 1.0),           # identical
     ((0.0, 0.0, 4.0, 2.0, 0.0), (10.0, 0.0, 4.0, 2.0, 0.0), 0.0),          # disjoint
@@ -99,6 +101,7 @@ def test_exact_iou_cases(a, b, expected):
         assert abs(float(iou) - expected) < tol
 
 
+@pytest.mark.assignment("rotated_iou")
 def test_iou_is_symmetric_and_invariant_to_a_half_turn():
     a, b = random_boxes(100, seed=2), random_boxes(100, seed=3)
     flipped = b.clone()
@@ -108,6 +111,7 @@ def test_iou_is_symmetric_and_invariant_to_a_half_turn():
     torch.testing.assert_close(rotated_giou(a, b), rotated_giou(a, flipped))
 
 
+@pytest.mark.assignment("rotated_iou")
 def test_pairwise_equals_elementwise_and_broadcasting():
     a, b = random_boxes(7, seed=4), random_boxes(5, seed=5)
     iou, giou = pairwise_rotated_iou(a, b), pairwise_rotated_giou(a, b)
@@ -120,6 +124,7 @@ def test_pairwise_equals_elementwise_and_broadcasting():
     assert pairwise_rotated_iou(a[:0], b).shape == (0, 5)
 
 
+@pytest.mark.assignment("rotated_iou")
 def test_giou_bounds_and_axis_aligned_formula():
     a, b = random_boxes(300, seed=6, spread=5.0), random_boxes(300, seed=7, spread=5.0)
     iou, giou = rotated_iou(a, b), rotated_giou(a, b)
@@ -139,6 +144,7 @@ def test_giou_bounds_and_axis_aligned_formula():
     torch.testing.assert_close(rotated_giou(a_ax, b_ax), inter / union - (enclose - union) / enclose)
 
 
+@pytest.mark.assignment("rotated_iou")
 def test_axis_aligned_giou_on_hand_made_pairs():
     # a 2 x 2 square at the origin and one shifted by 3 m along x: hull = bbox = 5 x 2, union = 8, IoU = 0
     giou = rotated_giou(t(0, 0, 2, 2, 0), t(3, 0, 2, 2, 0))
@@ -149,6 +155,7 @@ def test_axis_aligned_giou_on_hand_made_pairs():
     assert abs(float(giou) - (0.0 - (hull - 8.0) / hull)) < 1e-12
 
 
+@pytest.mark.assignment("rotated_iou")
 @pytest.mark.parametrize("a, b", [
     ((1.0, 2.0, 4.0, 2.0, 0.3), (1.0, 2.0, 4.0, 2.0, 0.3)),               # identical
     ((0.0, 0.0, 4.0, 2.0, 0.0), (0.0, 0.0, 4.0, 2.0, 0.0)),               # identical, axis-aligned
@@ -168,6 +175,7 @@ def test_gradients_are_finite_in_degenerate_configurations(a, b, dtype):
     assert torch.isfinite(a.grad).all() and torch.isfinite(b.grad).all()
 
 
+@pytest.mark.assignment("rotated_iou")
 def test_gradients_match_finite_differences():
     a = t(0.1, 0.2, 4.0, 2.0, 0.3).requires_grad_(True)
     b = t(1.0, 0.5, 3.5, 1.8, -0.4).requires_grad_(True)
@@ -183,6 +191,7 @@ def brute_force_nms(boxes, scores, threshold):
     return keep
 
 
+@pytest.mark.assignment("rotated_iou")
 @pytest.mark.parametrize("threshold", [0.1, 0.5])
 def test_nms_matches_a_shapely_brute_force(threshold):
     boxes = random_boxes(60, seed=8, spread=6.0)

@@ -157,6 +157,7 @@ def bilinear_by_hand(image: torch.Tensor, u: float, v: float) -> torch.Tensor:
     return out
 
 
+@pytest.mark.assignment("deformable_sampling")
 def test_ms_deform_sample_matches_naive_loop():
     gen = torch.Generator().manual_seed(0)
     B, Q, heads, dh, points = 2, 3, 2, 3, 2
@@ -199,6 +200,7 @@ def test_attention_weights_sum_to_one_per_head():
     assert weights.std() > 1e-3
 
 
+@pytest.mark.assignment("deformable_sampling")
 def test_msdeformattn_offset_of_one_cell_reads_the_neighbouring_cell():
     """Hand-made case: one head, one level, one point, offset (+1, 0) cells from a cell centre, identity
     projections -> the output is the value of the cell one column to the right (zero past the edge)."""

@@ -181,6 +181,7 @@ def test_wta_supervises_only_the_closest_mode():
     assert (block["traj"].grad[..., 2] == 0).all()                         # headings are not supervised
 
 
+@pytest.mark.assignment("wta_loss")
 def test_winner_uses_only_valid_steps():
     mu = torch.zeros(1, 2, 3, 2)
     mu[0, 1, 2] = 100.0                                                    # mode 1 is far off at step 2 only

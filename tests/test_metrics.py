@@ -132,6 +132,7 @@ def test_ap_is_pooled_over_scenes_not_averaged():
 
 
 # ------------------------------------------------------------------------------------------------ forecasting
+@pytest.mark.assignment("forecasting_metrics")
 def test_ade_fde_hand_computed_and_valid_steps():
     gt = np.zeros((1, 4, 3))
     gt[0, :, 0] = [1, 2, 3, 4]
@@ -145,6 +146,7 @@ def test_ade_fde_hand_computed_and_valid_steps():
     assert ade[0, 0] == pytest.approx(1.0) and fde[0, 0] == pytest.approx(1.0)
 
 
+@pytest.mark.assignment("forecasting_metrics")
 def test_k1_picks_most_probable_mode_and_k6_the_min_fde_mode():
     """Mode 0: constant offset 3 (ADE 3, FDE 3). Mode 1: offset 0 then 2.5 at the end (ADE 0.625, FDE 2.5).
     Mode 2: offset (3, 4) -> 5 everywhere, most probable (0.5). K = 1 -> mode 2; K = 6 -> mode 1 (min FDE)."""
@@ -160,6 +162,7 @@ def test_k1_picks_most_probable_mode_and_k6_the_min_fde_mode():
     assert e["bfde@6"][0] == pytest.approx(2.5 + 0.7 ** 2)
 
 
+@pytest.mark.assignment("forecasting_metrics")
 def test_miss_is_strictly_greater_than_two_metres():
     gt = np.zeros((2, 2, 3))
     traj = np.zeros((2, 1, 2, 2))

@@ -16,6 +16,7 @@ def angle_error(a, b):
     return wrap_angle(a - b).abs()
 
 
+@pytest.mark.assignment("pose_update")
 def test_headings_on_a_straight_path():
     alpha = 2.5
     s = torch.arange(1, 11, dtype=torch.float64)
@@ -25,6 +26,7 @@ def test_headings_on_a_straight_path():
     assert angle_error(heading, torch.full_like(heading, alpha)).max() < 1e-9
 
 
+@pytest.mark.assignment("pose_update")
 @pytest.mark.parametrize("direction", [1.0, -1.0])   # left and right turns
 def test_headings_on_a_circle_match_the_analytical_tangent(direction):
     radius, step, phi0 = 15.0, 0.2, 0.3          # 3 m per step on a 15 m circle
@@ -38,6 +40,7 @@ def test_headings_on_a_circle_match_the_analytical_tangent(direction):
     assert angle_error(heading[-1], tangent[-1] - direction * step / 2) < 1e-9
 
 
+@pytest.mark.assignment("pose_update")
 def test_stationary_objects_keep_their_heading():
     g = torch.Generator().manual_seed(0)
     theta0 = torch.tensor([1.2, -3.0, 0.0])
@@ -50,6 +53,7 @@ def test_stationary_objects_keep_their_heading():
     assert torch.isfinite(waypoints.grad).all()
 
 
+@pytest.mark.assignment("pose_update")
 def test_stop_and_go_keeps_the_last_moving_heading():
     # drive 2 m per step along +y for 3 steps, stop for 4 steps, then drive along -x
     xy = [(0.0, 2.0 * s) for s in range(1, 4)] + [(0.0, 6.0)] * 4 + [(-2.0 * s, 6.0) for s in range(1, 4)]
@@ -75,6 +79,7 @@ def zero_last_layers(update: PoseUpdate) -> None:
             mlp[-1].bias.zero_()
 
 
+@pytest.mark.assignment("pose_update")
 def test_zero_residual_keeps_poses_and_a_detection_shift_carries_the_trajectory():
     cfg = small_cfg()
     inp = random_inputs(cfg, seed=1)
@@ -108,6 +113,7 @@ def test_forecasting_gradients_do_not_move_the_detection():
     assert torch.count_nonzero(g_box[:2]) > 0
 
 
+@pytest.mark.assignment("pose_update")
 def test_pose_update_is_equivariant_to_rigid_motions():
     cfg = small_cfg()
     inp = random_inputs(cfg, seed=2)
@@ -128,6 +134,7 @@ def test_pose_update_is_equivariant_to_rigid_motions():
     torch.testing.assert_close(out2["mode_logits"], out["mode_logits"])
 
 
+@pytest.mark.assignment("pose_update")
 def test_t0_pose_of_every_mode_is_the_detection():
     cfg = small_cfg()
     inp = random_inputs(cfg, seed=3)
@@ -138,6 +145,7 @@ def test_t0_pose_of_every_mode_is_the_detection():
     torch.testing.assert_close(out["boxes"][..., [0, 1, 4]], poses[:, :, 0, 0])
 
 
+@pytest.mark.assignment("pose_update")
 @pytest.mark.parametrize("query_modes,query_time", [(1, None), (None, 1), (1, 1)])
 def test_smaller_query_volumes_still_give_F_modes_and_all_steps(query_modes, query_time):
     cfg = small_cfg(query_modes=query_modes, query_time=query_time)

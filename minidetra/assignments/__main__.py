@@ -36,15 +36,20 @@ def _list(args: argparse.Namespace) -> int:
         print(f"{a.name:<{width}}  ~{a.minutes:>3} min  {a.title}")
         print(f"{'':<{width}}  read: {a.notebook}, section '{a.section}'")
         for p in a.parts:
-            print(f"{'':<{width}}  edit: {p.path}::{p.function} ({p.what})")
+            reached = f"; called through {p.public}()" if p.public else ""
+            print(f"{'':<{width}}  edit: {p.path}::{p.function} ({p.what}{reached})")
+            if p.defines:
+                print(f"{'':<{width}}        the lines after its region need {p.defines}")
     return 0
 
 
 def _make(args: argparse.Namespace) -> int:
     manifest = make_student_version(args.root, args.out, only=_names(args.only), force=args.force)
     stubbed = [r for r in manifest["regions"] if r["stubbed"]]
+    cells = [c for c in manifest["notebook_cells"] if c["stubbed"]]
     print(f"student version in {args.out}: {len(stubbed)} solution regions stubbed "
-          f"({', '.join(manifest['stubbed']) or 'none'}), {len(manifest['regions']) - len(stubbed)} kept")
+          f"({', '.join(manifest['stubbed']) or 'none'}), {len(manifest['regions']) - len(stubbed)} kept; "
+          f"{len(cells)} notebook solution cells stubbed, {len(manifest['notebook_cells']) - len(cells)} kept")
     return 0
 
 

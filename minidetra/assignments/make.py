@@ -4,21 +4,26 @@
 untracked files git does not ignore; without git, a walk of the tree) except `.git`, caches and `runs/`, to
 `out`. Python files under the package get their markers removed; the regions of the chosen assignments become
 `raise NotImplementedError(...)` stubs that point at the notebook section explaining the idea. Signatures,
-docstrings and every other line are kept. A manifest `.assignments.json` at the top of `out` records what was
-stubbed (`grade` reads it to know which assignments to grade).
+docstrings and every other line are kept. In the notebooks, the cells that build a chosen assignment inline
+(tagged "solution") become stub cells (`notebooks.py`); every other notebook is copied unchanged. A manifest
+`.assignments.json` at the top of `out` records what was stubbed (`grade` reads it to know which assignments to
+grade).
 
-Before anything is written, `collect_regions` checks every marker of the package and the registry: a problem
-is a `MarkerError` whose message starts with `file:line:`.
+Before anything is written, `collect_regions` checks every marker of the package and the registry, and the
+solution cells of the notebooks are checked: a problem is a `MarkerError` whose message starts with
+`file:line:` (`file: cell N:` for a notebook).
 """
 from __future__ import annotations
 
 import ast
 import json
+import re
 import shutil
 import subprocess
 from pathlib import Path
 
-from minidetra.assignments.markers import MarkerError, Region, parse_source, rewrite_source
+from minidetra.assignments.markers import MarkerError, Region, parse_source, region_outputs, rewrite_source
+from minidetra.assignments.notebooks import SOLUTION_TAG, NotebookError, solution_cells, student_notebook
 from minidetra.assignments.registry import ASSIGNMENTS, Assignment, get_assignments, stub_message
 
 MANIFEST = ".assignments.json"
@@ -99,6 +104,7 @@ def collect_regions(root: Path, assignments: tuple[Assignment, ...] = ASSIGNMENT
                 parts = ", ".join(f"{p.path}::{p.function}" for p in known[region.name].parts)
                 raise MarkerError(rel, region.begin, f"the region '{region.name}' lies in {region.function}, which "
                                                      f"the registry does not list for it (its parts: {parts})")
+        _check_parts(rel, text, regions, known)
         if regions:
             found[rel] = (text, regions)
     for assignment in assignments:
@@ -113,12 +119,59 @@ def collect_regions(root: Path, assignments: tuple[Assignment, ...] = ASSIGNMENT
     return found
 
 
+def _check_parts(rel: str, text: str, regions: list[Region], known: dict[str, Assignment]) -> None:
+    """The registry's parts of one file against its regions: a region that does not end in a return has every
+    variable the lines after it read named in its part's `defines` (and a part without such a region has no
+    `defines`); a private function's part names the public function that reaches it, which must exist."""
+    public = {n.name for n in ast.parse(text).body if isinstance(n, (ast.FunctionDef, ast.ClassDef))
+              and not n.name.startswith("_")}
+    for assignment in {known[r.name] for r in regions}:
+        for part in (p for p in assignment.parts if p.path == rel):
+            own = [r for r in regions if r.name == assignment.name and r.function == part.function]
+            outputs = [n for r in own for n in region_outputs(text, r)]
+            line = own[0].begin if own else 1
+            unnamed = [n for n in outputs if not re.search(rf"(?<![\w.]){re.escape(n)}\b", part.defines or "")]
+            if unnamed:
+                raise MarkerError(rel, line, f"the region '{assignment.name}' in {part.function} does not end in a "
+                                             f"return and the lines after it read {', '.join(unnamed)}: name them "
+                                             f"in its registry Part's `defines` (the stub's message says them)")
+            if part.defines and not outputs:
+                raise MarkerError(rel, line, f"the registry Part {part.function} of '{assignment.name}' has "
+                                             f"`defines`, but its region ends in a return (drop `defines`)")
+            if (part.function.startswith("_") or part.public is not None) and part.public not in public:
+                raise MarkerError(rel, line, f"the registry Part {part.function} of '{assignment.name}' needs "
+                                             f"`public`: a public function of {rel} that reaches it "
+                                             f"(got {part.public!r})")
+
+
 def _git_commit(root: Path) -> str | None:
     try:
         return subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
                               check=True).stdout.strip() or None
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+def _student_notebooks(root: Path, files: list[str], chosen: set[str], assignments: dict[str, Assignment],
+                       rewritten: dict[str, str]) -> list[dict]:
+    """Check the solution cells of every notebook among `files` and put the student text of each notebook
+    that has chosen ones into `rewritten`. Returns the manifest's "notebook_cells"."""
+    cells = []
+    for rel in (f for f in files if f.endswith(".ipynb")):
+        data = (root / rel).read_bytes()
+        if f'"{SOLUTION_TAG}"'.encode() not in data:
+            continue
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError:
+            raise NotebookError(rel, 0, "not a notebook (not UTF-8 text)") from None
+        found = solution_cells(text, rel, set(assignments))
+        cells += [{"notebook": rel, "cell": c.index, "assignment": c.name, "stubbed": c.name in chosen}
+                  for c in found]
+        new = student_notebook(text, rel, chosen, assignments)
+        if new is not None:
+            rewritten[rel] = new
+    return cells
 
 
 def make_student_version(root: Path, out: Path, only: list[str] | None = None,
@@ -132,7 +185,9 @@ def make_student_version(root: Path, out: Path, only: list[str] | None = None,
         only: assignment names to stub; the other regions keep their reference code (markers removed).
         mode: "student", or "trace" (all reference code, with region-hit recording; see `markers`).
     Returns:
-        the manifest written to out/.assignments.json: {"mode", "stubbed", "regions", "source", "commit"}.
+        the manifest written to out/.assignments.json: {"mode", "stubbed", "regions", "notebook_cells",
+        "source", "commit"}; "notebook_cells" lists the solution cells ({"notebook", "cell", "assignment",
+        "stubbed"}; see `notebooks.py`).
     Raises:
         MarkerError for marker / registry problems; ValueError for unknown names or an unusable `out`.
     """
@@ -160,8 +215,10 @@ def make_student_version(root: Path, out: Path, only: list[str] | None = None,
             raise MarkerError(rel, err.lineno or 1, f"the {mode} version of this file does not parse "
                                                     f"({err.msg}); check the region boundaries") from None
         rewritten[rel] = new
+    files = repository_files(root)
+    notebook_cells = _student_notebooks(root, files, set(chosen), by_name, rewritten)
     out.mkdir(parents=True, exist_ok=True)
-    for rel in repository_files(root):
+    for rel in files:
         target = out / rel
         target.parent.mkdir(parents=True, exist_ok=True)
         if rel in rewritten:
@@ -176,6 +233,7 @@ def make_student_version(root: Path, out: Path, only: list[str] | None = None,
         "regions": [{"assignment": r.name, "function": r.function, "region": r.key,
                      "stubbed": r.name in chosen}
                     for _, file_regions in regions.values() for r in file_regions],
+        "notebook_cells": notebook_cells,
         "source": str(root),
         "commit": _git_commit(root),
     }

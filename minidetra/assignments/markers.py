@@ -164,6 +164,75 @@ def parse_source(text: str, path: str, known: Iterable[str] | None = None) -> li
     return located
 
 
+_MUTATORS = {"append", "extend", "insert", "update", "add", "setdefault", "pop", "clear", "remove", "discard"}
+
+
+def _ends_in_return(statement: ast.stmt) -> bool:
+    """Whether control never falls through `statement`: a return or raise (also at the end of a with block or
+    of both branches of an if)."""
+    if isinstance(statement, (ast.Return, ast.Raise)):
+        return True
+    if isinstance(statement, (ast.With, ast.AsyncWith)):
+        return _ends_in_return(statement.body[-1])
+    if isinstance(statement, ast.If):
+        return bool(statement.orelse) and _ends_in_return(statement.body[-1]) \
+            and _ends_in_return(statement.orelse[-1])
+    return False
+
+
+def _function_node(tree: ast.AST, qualified: str) -> ast.AST | None:
+    nodes = [tree]
+    for name in qualified.split("."):
+        nodes = [n for parent in nodes for n in ast.iter_child_nodes(parent)
+                 if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and n.name == name]
+        if not nodes:
+            return None
+    return nodes[0]
+
+
+def region_outputs(text: str, region: Region) -> list[str]:
+    """The variables a region must leave for the lines after it; [] when it ends in a return or raise.
+
+    A variable counts when the region binds it (an assignment, a `for` or `with ... as` target) or changes it in
+    place (`x.append(...)`, `x.mul_(...)`, `x[i] = ...`, `x.attr = ...`) and its function reads it after the
+    region, or, for a region inside a loop, anywhere else in that loop (the next iteration). In the order the
+    region first mentions them.
+    """
+    function = _function_node(ast.parse(text), region.function)
+    if function is None:
+        return []
+    inside = lambda line: region.begin < line < region.end                        # noqa: E731
+    lines = lambda node: (getattr(node, "lineno", 0), getattr(node, "end_lineno", 0))   # noqa: E731
+    top = [s for s in ast.walk(function) if isinstance(s, ast.stmt) and inside(s.lineno)
+           and s.col_offset == len(region.indent)]
+    if top and _ends_in_return(max(top, key=lambda s: s.lineno)):
+        return []
+    loops = [n for n in ast.walk(function) if isinstance(n, (ast.For, ast.AsyncFor, ast.While))
+             and n.lineno < region.begin < n.end_lineno]
+    written: dict[str, int] = {}
+    read_after: set[str] = set()
+    for node in ast.walk(function):
+        line, _ = lines(node)
+        if inside(line):
+            target = None
+            if isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+                target = node
+            elif isinstance(node, (ast.Subscript, ast.Attribute)) and isinstance(node.ctx, ast.Store):
+                target = node.value
+            elif isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) \
+                    and (node.func.attr in _MUTATORS or node.func.attr.endswith("_")
+                         and not node.func.attr.startswith("_")):
+                target = node.func.value
+            while isinstance(target, (ast.Subscript, ast.Attribute)):
+                target = target.value
+            if isinstance(target, ast.Name):
+                written[target.id] = min(written.get(target.id, line), line)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Load) \
+                and (line > region.end or any(loop.lineno <= line <= loop.end_lineno for loop in loops)):
+            read_after.add(node.id)
+    return sorted((n for n in written if n in read_after), key=lambda n: (written[n], n))
+
+
 StubFor = Callable[[Region], str]
 
 

@@ -1,10 +1,10 @@
 """The classroom assignments: what a student implements, where, which tests grade it, and what to read first.
 
 Each `Assignment` lists the functions that hold its solution regions (`parts`), the tests that grade it (test
-files whose tests carry `@pytest.mark.assignment("<name>")`, and pytest node ids for tests in files that are not
-marked yet), the notebook section that explains the idea, and the expected effort.
+files whose tests carry `@pytest.mark.assignment("<name>")`; pytest node ids only for a test that cannot be
+marked), the notebook section that explains the idea, and the expected effort.
 `python -m minidetra.assignments make` checks this list against the markers in the source (every part has a
-region, every region is listed), and
+region, every region is listed, a region that does not end in a return has its outputs named in `defines`), and
 `python -m minidetra.assignments audit` checks that every grading test runs its own assignment's regions and
 no other assignment's, so that a student's score on one assignment never depends on another.
 
@@ -25,12 +25,18 @@ class Part:
     path: the file, relative to the repository root. function: its qualified name (e.g. "Class.method").
     what: what the student writes there, in a few words (it goes into the stub's message).
     section: the notebook section for this part, when it is not the assignment's section.
+    defines: for a region that does not end in a return, what it must leave for the lines after it, with
+        shapes; it goes into the stub's message, and `make` checks that it names every such variable.
+    public: the public function that reaches this part when `function` is private (e.g. `rotated_iou` for
+        `_overlaps`): what the notebooks call, and what a student-version notebook says to import.
     """
 
     path: str
     function: str
     what: str
     section: str | None = None
+    defines: str | None = None
+    public: str | None = None
 
 
 @dataclass(frozen=True)
@@ -38,11 +44,12 @@ class Assignment:
     """One assignment.
 
     name: identifier used by the markers and on the command line. title: one line for tables.
-    parts: the functions with its solution regions. tests: pytest node ids that grade it, relative to the
-    repository root ("file", "file::test" or "file::test[param]"). notebook, section: where the idea is
-    explained (the stub points there; a part may name another section of the same notebook). minutes: expected
-    effort for a student who has read the notebook. marked_in: test files whose tests marked
-    `@pytest.mark.assignment("<name>")` also grade it (a marked test that is renamed is still graded).
+    parts: the functions with its solution regions. tests: pytest node ids that also grade it, relative to the
+    repository root ("file", "file::test" or "file::test[param]"), for tests that cannot carry a marker (a
+    renamed one counts as missing). notebook, section: where the idea is explained (the stub points there; a
+    part may name another section of the same notebook). minutes: expected effort for a student who has read
+    the notebook. marked_in: test files whose tests marked `@pytest.mark.assignment("<name>")` grade it (a
+    marked test that is renamed is still graded).
     """
 
     name: str
@@ -60,6 +67,8 @@ _COMPONENTS = "tests/test_assignment_components.py"
 _METRICS = "tests/test_metrics.py"
 _ATTENTION = "tests/test_attention.py"
 _POSE = "tests/test_pose_update.py"
+_LIDAR = "tests/test_lidar_encoder.py"
+_LOSSES = "tests/test_losses.py"
 
 ASSIGNMENTS: tuple[Assignment, ...] = (
     Assignment(
@@ -67,12 +76,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
         title="Multi-scale deformable sampling (the core of deformable attention)",
         parts=(Part("minidetra/lidar/deformable.py", "ms_deform_sample",
                     "weighted bilinear samples of every level"),),
-        tests=("tests/test_lidar_encoder.py::test_ms_deform_sample_matches_naive_loop",
-               "tests/test_lidar_encoder.py::test_msdeformattn_offset_of_one_cell_reads_the_neighbouring_cell"),
+        tests=(),
         notebook="notebooks/01_lidar_encoder.ipynb",
         section="3. Multi-scale deformable attention (Zhu et al. 2020)",
         minutes=60,
-        marked_in=(_COMPONENTS,),
+        marked_in=(_LIDAR, _COMPONENTS),
     ),
     Assignment(
         name="factorized_attention",
@@ -81,24 +89,22 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
                     "attention along one axis of the query volume"),
                Part("minidetra/model/attention.py", "ObjectSelfAttention.key_valid",
                     "the mask of padded objects")),
-        tests=(f"{_ATTENTION}::test_factorized_attention_equals_masked_joint_attention",
-               f"{_ATTENTION}::test_object_attention_ignores_padded_objects"),
+        tests=(),
         notebook="notebooks/05_factorized_self_attention.ipynb",
         section="1. Each attention, built inline",
         minutes=40,
+        marked_in=(_ATTENTION,),
     ),
     Assignment(
         name="knn_map_attention",
         title="k-nearest map attention: neighbour selection and gathering",
         parts=(Part("minidetra/model/map_attention.py", "knn_indices", "the k nearest valid map tokens"),
                Part("minidetra/model/map_attention.py", "gather_tokens", "gathering tokens at neighbour indices")),
-        tests=(f"{_ATTENTION}::test_knn_matches_brute_force",
-               f"{_ATTENTION}::test_only_three_time_steps_read_the_map[knn]",
-               f"{_ATTENTION}::test_padded_map_tokens_change_nothing[knn]",
-               f"{_ATTENTION}::test_map_knn_with_k_at_least_m_equals_global"),
+        tests=(),
         notebook="notebooks/06_local_cross_attention.ipynb",
         section="2. k-nearest map attention",
         minutes=40,
+        marked_in=(_ATTENTION,),
     ),
     Assignment(
         name="pose_update",
@@ -107,36 +113,27 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
                     "headings from finite differences, kept when stationary"),
                Part("minidetra/model/pose_update.py", "PoseUpdate.forward",
                     "step 3, the waypoints from residuals in the t = 0 frame",
-                    section="3. The whole pose update, inline")),
-        tests=(f"{_POSE}::test_headings_on_a_straight_path",
-               f"{_POSE}::test_headings_on_a_circle_match_the_analytical_tangent",
-               f"{_POSE}::test_stationary_objects_keep_their_heading",
-               f"{_POSE}::test_stop_and_go_keeps_the_last_moving_heading",
-               f"{_POSE}::test_zero_residual_keeps_poses_and_a_detection_shift_carries_the_trajectory",
-               f"{_POSE}::test_pose_update_is_equivariant_to_rigid_motions",
-               f"{_POSE}::test_t0_pose_of_every_mode_is_the_detection",
-               f"{_POSE}::test_smaller_query_volumes_still_give_F_modes_and_all_steps"),
+                    section="3. The whole pose update, inline",
+                    defines="mu (B, N, F, Tf, 2): the new waypoints in the ego frame (metres)")),
+        tests=(),
         notebook="notebooks/07_pose_update_and_refinement.ipynb",
         section="1. Headings from finite differences",
         minutes=60,
+        marked_in=(_POSE,),
     ),
     Assignment(
         name="rotated_iou",
         title="Rotated BEV IoU by polygon clipping",
-        parts=(Part("minidetra/geometry.py", "_clip_half_plane", "one Sutherland-Hodgman clipping step"),
-               Part("minidetra/geometry.py", "_overlaps", "the intersection polygon, its area and the IoU")),
-        tests=(f"{_GEOMETRY}::test_iou_and_giou_match_shapely_on_random_pairs",
-               f"{_GEOMETRY}::test_exact_iou_cases",
-               f"{_GEOMETRY}::test_iou_is_symmetric_and_invariant_to_a_half_turn",
-               f"{_GEOMETRY}::test_pairwise_equals_elementwise_and_broadcasting",
-               f"{_GEOMETRY}::test_giou_bounds_and_axis_aligned_formula",
-               f"{_GEOMETRY}::test_axis_aligned_giou_on_hand_made_pairs",
-               f"{_GEOMETRY}::test_gradients_are_finite_in_degenerate_configurations",
-               f"{_GEOMETRY}::test_gradients_match_finite_differences",
-               f"{_GEOMETRY}::test_nms_matches_a_shapely_brute_force"),
+        parts=(Part("minidetra/geometry.py", "_clip_half_plane", "one Sutherland-Hodgman clipping step",
+                    public="rotated_iou"),
+               Part("minidetra/geometry.py", "_overlaps", "the intersection polygon, its area and the IoU",
+                    defines="iou (P,) and union (P,): the IoU and the union area (m^2) of each pair",
+                    public="rotated_iou")),
+        tests=(),
         notebook="notebooks/08_learning.ipynb",
         section="1. Rotated IoU by polygon clipping",
         minutes=60,
+        marked_in=(_GEOMETRY,),
     ),
     Assignment(
         name="hungarian_matching",
@@ -144,7 +141,8 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
         parts=(Part("minidetra/losses/matcher.py", "HungarianMatcher.cost_matrix",
                     "the matching cost of every (prediction, object) pair"),
                Part("minidetra/losses/matcher.py", "HungarianMatcher.__call__",
-                    "the minimum-cost assignment of one scene")),
+                    "the minimum-cost assignment of one scene",
+                    defines="matches with this scene's (pred_idx, gt_idx) appended (padded indices)")),
         tests=(),
         notebook="notebooks/08_learning.ipynb",
         section="5. Hungarian matching",
@@ -157,11 +155,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
         parts=(Part("minidetra/losses/forecasting.py", "winner_modes", "the choice of the winner mode"),
                Part("minidetra/losses/forecasting.py", "forecasting_loss",
                     "the Laplacian NLL of the winner and the mode cross-entropy")),
-        tests=("tests/test_losses.py::test_winner_uses_only_valid_steps",),
+        tests=(),
         notebook="notebooks/08_learning.ipynb",
         section="7. The forecasting loss: Laplacian likelihood, winner takes all",
         minutes=45,
-        marked_in=(_COMPONENTS,),
+        marked_in=(_LOSSES, _COMPONENTS),
     ),
     Assignment(
         name="forecasting_metrics",
@@ -169,13 +167,11 @@ ASSIGNMENTS: tuple[Assignment, ...] = (
         parts=(Part("minidetra/metrics/forecasting.py", "displacement_errors", "ADE and FDE over valid steps"),
                Part("minidetra/metrics/forecasting.py", "per_object_errors",
                     "the K = 1 and K = 6 metrics of each object")),
-        tests=(f"{_METRICS}::test_ade_fde_hand_computed_and_valid_steps",
-               f"{_METRICS}::test_k1_picks_most_probable_mode_and_k6_the_min_fde_mode",
-               f"{_METRICS}::test_miss_is_strictly_greater_than_two_metres"),
+        tests=(),
         notebook="notebooks/09_metrics.ipynb",
         section="2. Forecasting metrics (Argoverse 2 Motion definitions)",
         minutes=45,
-        marked_in=(_COMPONENTS,),
+        marked_in=(_METRICS, _COMPONENTS),
     ),
 )
 
@@ -193,9 +189,23 @@ def get_assignments(names: list[str] | None = None,
 
 
 def stub_message(assignment: Assignment, function: str) -> str:
-    """The message of the NotImplementedError that replaces a region of `assignment` in `function`."""
+    """The message of the NotImplementedError that replaces a region of `assignment` in `function`: what to
+    write, what the lines after the region need (`Part.defines`), and the notebook section to read."""
     part = next((p for p in assignment.parts if p.function == function), None)
     what = part.what if part is not None else assignment.title
+    needs = f"the lines after it need {part.defines}; " if part is not None and part.defines else ""
     section = part.section if part is not None and part.section else assignment.section
-    return (f"assignment {assignment.name}: implement {function} ({what}); see {assignment.notebook}, "
+    return (f"assignment {assignment.name}: implement {function} ({what}); {needs}see {assignment.notebook}, "
             f"section '{section}'")
+
+
+def library_imports(assignment: Assignment) -> list[str]:
+    """The import lines that give a notebook the library's version of what `assignment`'s students write:
+    `from <module> import <name>` per module, with each part's public name (its class for a method)."""
+    modules: dict[str, list[str]] = {}
+    for part in assignment.parts:
+        module = part.path.removesuffix(".py").replace("/", ".").removesuffix(".__init__")
+        name = part.public or part.function.split(".")[0]
+        if name not in modules.setdefault(module, []):
+            modules[module].append(name)
+    return [f"from {module} import {', '.join(names)}" for module, names in modules.items()]
