@@ -10,6 +10,7 @@ Commands (each is one `_add_<command>` function in `COMMANDS` that registers a s
     python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json FILE]
     python -m minidetra bench [SUITE ...] [options]
     python -m minidetra ablate --out DIR [--variants NAME ...] [--steps N]
+    python -m minidetra convert-av2 LOG_DIR [LOG_DIR ...] --out DIR [--every K] [--workers W]
 
 Errors (`minidetra.errors.MinidetraError`: bad data, an unusable run folder or checkpoint, a file that cannot be
 written, an option out of range) are one line on stderr, `error: <message>` (for a file `error: <file>: <problem>`),
@@ -209,8 +210,14 @@ def _add_ablate(sub: argparse._SubParsersAction) -> None:
     add_ablate_parser(sub)
 
 
+def _add_convert_av2(sub: argparse._SubParsersAction) -> None:
+    from minidetra.data.av2_convert import add_convert_av2_parser
+    add_convert_av2_parser(sub)
+
+
 COMMANDS: list[Callable[[argparse._SubParsersAction], None]] = [_add_generate_data, _add_check_data, _add_render,
-                                                                 _add_train, _add_evaluate, _add_bench, _add_ablate]
+                                                                 _add_train, _add_evaluate, _add_bench, _add_ablate,
+                                                                 _add_convert_av2]
 
 
 def build_parser() -> argparse.ArgumentParser:

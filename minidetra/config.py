@@ -158,6 +158,10 @@ class TrainConfig:
     # scene augmentation (minidetra.data.augment); the paper describes none, so the `paper` preset has it off
     augment_rotate: bool = False      # rotate every training scene about the ego by an angle ~ U[-pi, pi)
     augment_reflect: bool = False     # mirror it (y -> -y) with probability 0.5 (left-hand traffic)
+    # "fp32" or "bf16": bf16 autocasts the forward pass (minidetra.devices; boxes, losses, metrics stay fp32). It is
+    # part of the config because it changes the numbers a run produces. The device is not: a checkpoint must load
+    # and a run must resume on any machine (a CUDA run on a laptop's CPU), and where a run computes is not what it is.
+    precision: str = "fp32"
 
 
 @dataclass(frozen=True)
@@ -199,7 +203,25 @@ def tiny() -> Config:
     return Config(model=model, loss=LossConfig(), train=train)
 
 
-PRESETS = {"tiny": tiny, "paper": paper}
+def av2() -> Config:
+    """`tiny`'s sizes on Argoverse 2 data (`python -m minidetra convert-av2`), with the paper's 80 m x 80 m RoI.
+
+    Differences from `tiny`, and why:
+    * RoI 80 m (roi_half 40 m, the paper's AV2 setting) and voxels of 0.5 m instead of 0.4 m: 80 / 0.4 = 200 cells
+      is not divisible by 16, as the backbone needs; 0.5 m gives a 160 x 160 grid (1.6 x tiny's cells).
+    * Map nodes kept within 60 m of the ego instead of 40 m (the paper preset's value): the RoI's corners lie
+      56.6 m away.
+    * N = 100 queries instead of 32: the 80 m RoI is 2.4 x tiny's area, and a real street holds more vehicles
+      (the bundled AV2 sample: 16 per scene, where the toy world has about 5); the paper uses 400.
+    """
+    base = tiny()
+    lidar = dataclasses.replace(base.model.lidar, roi_half=40.0, voxel_size=0.5)
+    mapc = dataclasses.replace(base.model.map, map_half=60.0)
+    model = dataclasses.replace(base.model, name="av2", lidar=lidar, map=mapc, num_queries=100)
+    return dataclasses.replace(base, model=model)
+
+
+PRESETS = {"tiny": tiny, "paper": paper, "av2": av2}
 
 
 def get_config(name: str) -> Config:
