@@ -2,6 +2,7 @@
 
     python -m minidetra ablate --out DIR [--steps N] [--jobs 2] [--variants full no_refine ...] [--data DIR]
                                [--val-data DIR] [--split val] [--seeds 0 1 2] [--variant-seeds K]
+                               [--device cpu] [--precision fp32]
 
 Every variant is the `tiny` preset with one switch of `ModelConfig` changed (the table below), trained with the
 *same* budget (steps, batch, learning rate) and seeds by `minidetra.train.train`, then evaluated on a split by
@@ -38,6 +39,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -47,6 +49,7 @@ import torch
 
 from minidetra.atomic import write_text_atomic
 from minidetra.config import Config, from_dict, get_config, to_dict
+from minidetra.errors import UsageError
 
 # name -> (ModelConfig changes, paper row, description)
 VARIANTS: dict[str, tuple[dict[str, Any], str, str]] = {
@@ -71,44 +74,49 @@ TABLE_KEYS = ("ap@0.3", "ap@0.5", "ap@0.7", "occ_ap", "traj_ap", "mr@1", "mr@6",
               "fde@6", "bfde@6")
 
 
-def variant_config(name: str, steps: int, base: Config | None = None, seed: int | None = None) -> Config:
+def variant_config(name: str, steps: int, base: Config | None = None, seed: int | None = None,
+                   precision: str | None = None) -> Config:
     """The `tiny` preset (or `base`) with variant `name`'s model switch, a budget of `steps` steps and (if given)
-    another training seed."""
+    another training seed and another training precision (`TrainConfig.precision`)."""
     if name not in VARIANTS:
         raise ValueError(f"unknown ablation variant {name!r}; choose from {sorted(VARIANTS)}")
     cfg = get_config("tiny") if base is None else base
     changes = VARIANTS[name][0]
     train = dataclasses.replace(cfg.train, steps=steps, log_every=10, ckpt_every=min(steps, CKPT_EVERY),
-                                seed=cfg.train.seed if seed is None else seed)
+                                seed=cfg.train.seed if seed is None else seed,
+                                precision=cfg.train.precision if precision is None else precision)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **changes), train=train)
 
 
 @torch.no_grad()
 def evaluate_variant(checkpoint: str | Path, data: str | Path = "data_tiny", split: str = "val",
-                     relaxed_recall: float = RELAXED_RECALL, batch_size: int = 4) -> dict:
+                     relaxed_recall: float = RELAXED_RECALL, batch_size: int = 4, device: str = "cpu") -> dict:
     """Score one trained variant on a split: the metrics of every block (`evaluate_blocks`), the forecasting
     metrics of the final block at a lower recall point, and the loss terms on the split.
 
     Returns {"final": row, "block0": row (SPEC §8 rows), "relaxed": {forecasting keys, "recall"},
     "val_loss": {"init", "det", "for"} (the header's loss and the final block's detection / forecasting loss,
     averaged over the split's scenes)}. The forward pass is the one of `minidetra.evaluate.predict_split`, done
-    here so that the same outputs also give the losses.
+    here so that the same outputs also give the losses. `device`: where the forward pass runs (fp32, whatever the
+    training precision, so that every variant is scored by the same arithmetic).
     """
     from minidetra.checkpoint import load_model
     from minidetra.data.dataset import SceneDataset, collate_scenes
+    from minidetra.devices import resolve_device, to_device
     from minidetra.evaluate import TARGET_KEYS
     from minidetra.losses import total_loss
     from minidetra.map.lane_graph import LaneGraphTransform
     from minidetra.metrics import evaluate_blocks, forecasting_metrics, merge_batches, predictions_from_output
     from minidetra.metrics.forecasting import METRIC_KEYS
 
-    model, cfg, _ = load_model(checkpoint)
+    device = resolve_device(device)
+    model, cfg, _ = load_model(checkpoint, device)
     dataset = SceneDataset(data, split, transform=LaneGraphTransform(cfg.model.map))
     last = f"block{cfg.model.num_blocks}"
     per_batch, targets, sums = [], [], {"init": 0.0, "det": 0.0, "for": 0.0}
     for start in range(0, len(dataset), batch_size):
         scenes = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
-        batch = collate_scenes(scenes)
+        batch = to_device(collate_scenes(scenes), device)
         outputs = model(batch)
         per_batch.append(predictions_from_output(outputs))
         targets += [{k: s[k] for k in TARGET_KEYS} for s in scenes]
@@ -124,10 +132,18 @@ def evaluate_variant(checkpoint: str | Path, data: str | Path = "data_tiny", spl
 
 
 def job_key(job: tuple) -> dict:
-    """Everything that decides a run's result: variant, seed, steps, data, evaluation split and the full config."""
-    name, steps, _, data, val_data, _, _, seed, split = job
+    """Everything that decides a run's result: variant, seed, steps, data, evaluation split and the full config
+    (the training precision is in it; the device is not, as in a checkpoint)."""
+    name, steps, _, data, val_data, _, _, seed, split = job[:9]
+    precision = job_options(job)[1]
     return {"name": name, "seed": seed, "steps": steps, "data": str(data), "val_data": str(val_data),
-            "split": split, "config": to_dict(variant_config(name, steps, seed=seed))}
+            "split": split, "config": to_dict(variant_config(name, steps, seed=seed, precision=precision))}
+
+
+def job_options(job: tuple) -> tuple[str, str]:
+    """(device, precision) of a job: its optional 10th and 11th entries, "cpu" and "fp32" when left out."""
+    given, defaults = tuple(job[9:11]), ("cpu", "fp32")
+    return (*given, *defaults[len(given):])
 
 
 def finished_row(job: tuple) -> dict | None:
@@ -155,7 +171,7 @@ def same_job(stored: dict | None, key: dict) -> bool:
 def run_variant(job: tuple) -> dict:
     """Train and evaluate one variant with one seed (top level, so a worker process can run it); returns its row.
 
-    job = (name, steps, out, data, val_data, threads, keep_weights, seed, split). The run lives in
+    job = (name, steps, out, data, val_data, threads, keep_weights, seed, split[, device, precision]). The run lives in
     out/<name>/seed<seed>/. Its ``eval.json`` is reused only when its ``job`` record -- everything that decides
     the result: variant, seed, steps, data, evaluation split and the full config -- equals this job's; otherwise
     (another --steps, --data, ...) the variant is trained again.
@@ -163,9 +179,10 @@ def run_variant(job: tuple) -> dict:
     from minidetra.model.detra import DeTra, count_parameters
     from minidetra.train import train
 
-    name, steps, out, data, val_data, threads, keep_weights, seed, split = job
+    name, steps, out, data, val_data, threads, keep_weights, seed, split = job[:9]
+    device, precision = job_options(job)
     torch.set_num_threads(threads)
-    cfg, key = variant_config(name, steps, seed=seed), job_key(job)
+    cfg, key = variant_config(name, steps, seed=seed, precision=precision), job_key(job)
     run = Path(out) / name / f"seed{seed}"
     done, started = run / "eval.json", run / "job.json"
     row = finished_row(job)
@@ -180,9 +197,10 @@ def run_variant(job: tuple) -> dict:
     run.mkdir(parents=True, exist_ok=True)
     if not resume:
         write_text_atomic(started, json.dumps(key, indent=2) + "\n")
-    train(cfg, run, data, resume=resume, progress=False)
+    where = {} if device == "cpu" else {"device": device}       # (the default: the calls as they always were)
+    train(cfg, run, data, resume=resume, progress=False, **where)
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
-    results = evaluate_variant(run / "last.pt", val_data, split)
+    results = evaluate_variant(run / "last.pt", val_data, split, **where)
     row = {"name": name, "seed": seed, "paper_row": VARIANTS[name][1], "description": VARIANTS[name][2],
            "changes": VARIANTS[name][0], "params": count_parameters(DeTra(cfg.model))["total"],
            "steps": steps, "train_s": round(logged_seconds(log), 1), "threads": threads, "resumed": resume,
@@ -209,7 +227,8 @@ def logged_seconds(log: list[dict]) -> float:
 def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequence[str] = DEFAULT_VARIANTS,
                   jobs: int = 2, data: str | Path = "data_tiny", keep_weights: bool = False,
                   val_data: str | Path = "data_tiny", seeds: Sequence[int] = (0,), split: str = "val",
-                  variant_seeds: int | None = None, collect: bool = False) -> dict:
+                  variant_seeds: int | None = None, collect: bool = False, device: str = "cpu",
+                  precision: str = "fp32") -> dict:
     """Train `variants` on data/train and evaluate them on val_data/split (in `jobs` processes of one thread
     each); write results.json (a row per variant and seed) and results.md.
 
@@ -217,7 +236,9 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
     the first `variant_seeds` of them (default: all). The full model's seeds run first, then the variants seed by
     seed, so that an ablation stopped half-way (and rerun: finished runs are reused, a half-done one resumes)
     has its noise floor first and then a whole table per seed. With `collect`, nothing is trained: the tables
-    hold the runs of this job that are finished, and ``missing`` lists the others.
+    hold the runs of this job that are finished, and ``missing`` lists the others. `device` and `precision` go to
+    every variant's training (`minidetra.train.train`; the precision through the config) and `device` to its
+    evaluation.
     """
     for name in variants:
         variant_config(name, steps)                      # fail early on an unknown name
@@ -229,7 +250,7 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
         raise ValueError(f"variant_seeds must be between 1 and the {len(seeds)} seeds given, got {variant_seeds}")
     order = [("full", seed) for seed in seeds if "full" in variants]
     order += [(name, seed) for seed in seeds[:k] for name in variants if name != "full"]
-    work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights, seed, split)
+    work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights, seed, split, device, precision)
             for name, seed in order]
     start = time.perf_counter()
 
@@ -259,7 +280,9 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
                           + ("" if tuple(variants) == DEFAULT_VARIANTS else " --variants " + " ".join(variants))
                           + ("" if tuple(seeds) == (0,) else " --seeds " + " ".join(map(str, seeds)))
                           + ("" if variant_seeds is None else f" --variant-seeds {variant_seeds}")
-                          + ("" if split == "val" else f" --split {split}"),
+                          + ("" if split == "val" else f" --split {split}")
+                          + ("" if device == "cpu" else f" --device {device}")
+                          + ("" if precision == "fp32" else f" --precision {precision}"),
                "variants": rows, "summary": summarize(rows), "missing": missing}
     write_text_atomic(out / "results.json", json.dumps(results, indent=2) + "\n")
     write_text_atomic(out / "results.md", format_markdown(results))
@@ -375,6 +398,12 @@ def format_markdown(results: dict) -> str:
 # command line (registered in minidetra.cli)
 # ------------------------------------------------------------------------------------------------------------
 def run_ablate(args: argparse.Namespace) -> int:
+    from minidetra.devices import check_precision, resolve_device
+
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise UsageError("ablate trains each variant in one process (--jobs of them at once); "
+                         "start it without torchrun")
+    check_precision(args.precision, resolve_device(args.device))        # a missing device: one line, before training
     if args.steps < 1 or args.jobs < 1:
         print("error: --steps and --jobs must be >= 1", file=sys.stderr)
         return 1
@@ -386,7 +415,8 @@ def run_ablate(args: argparse.Namespace) -> int:
         print(f"error: unknown variants {unknown}; choose from {sorted(VARIANTS)}", file=sys.stderr)
         return 1
     results = run_ablations(args.out, args.steps, args.variants, args.jobs, args.data, args.keep_weights,
-                            args.val_data, args.seeds, args.split, args.variant_seeds, args.collect)
+                            args.val_data, args.seeds, args.split, args.variant_seeds, args.collect,
+                            args.device, args.precision)
     print((args.out / "results.md").read_text())
     print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} "
           f"({results['wall_s'] / 60:.1f} min of training)")
@@ -416,4 +446,6 @@ def add_ablate_parser(sub: argparse._SubParsersAction) -> None:
                    help="train nothing: write the tables of the runs of this job finished so far (a partial table "
                         "lists the missing runs)")
     p.add_argument("--split", default="val", help="split of --val-data that evaluates the variants (default val)")
+    from minidetra.devices import add_device_options
+    add_device_options(p)
     p.set_defaults(func=run_ablate)

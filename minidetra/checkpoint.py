@@ -169,8 +169,12 @@ def check_weights_match(path: str | os.PathLike, model: nn.Module, state: dict[s
         raise CheckpointError(f"{path}: config does not match the weights: " + "; ".join(problems) + " parameters")
 
 
-def load_model(path: str | os.PathLike) -> tuple[nn.Module, Config, dict]:
-    """Rebuild the `DeTra` model a checkpoint describes and load its weights.
+def load_model(path: str | os.PathLike, device: str | torch.device | None = None) -> tuple[nn.Module, Config, dict]:
+    """Rebuild the `DeTra` model a checkpoint describes and load its weights, on `device` (default: the CPU).
+
+    A checkpoint loads on any machine, whatever device trained it: `read_checkpoint` maps every tensor to the CPU
+    (``map_location="cpu"``: a file written on a GPU holds CUDA tensors, which a machine without CUDA cannot make),
+    and the model is moved to `device` afterwards.
 
     Returns:
         (model in eval mode, its Config, the raw checkpoint dict (step, optimizer state, ...)).
@@ -185,6 +189,8 @@ def load_model(path: str | os.PathLike) -> tuple[nn.Module, Config, dict]:
         raise CheckpointError(f"{path}: stored config does not build a model ({type(err).__name__}: {err})") from None
     check_weights_match(path, model, data["model"])
     model.load_state_dict(data["model"])
+    if device is not None:
+        model.to(device)
     model.eval()
     return model, cfg, data
 

@@ -3,6 +3,7 @@
 
     python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json OUT] [--batch-size B]
                                  [--baselines] [--timing] [--bootstrap R] [--bootstrap-seed S] [--rotate DEG]
+                                 [--device cpu] [--precision fp32]
 
 The model runs over the split in eval mode without gradients. Every entry of its ``blocks`` list (i = 0, the
 initial poses, to i = B) becomes per-scene prediction dicts -- scores = sigmoid(logits), mode probabilities =
@@ -10,6 +11,9 @@ softmax(mode_logits), only the queries that exist (`query_valid`) -- and `minide
 scores them against the scenes' ground truth. The command prints the paper-style table (one row per block) and
 writes the JSON of SPEC §8: ``{"blocks": [{"block": 0, "ap@0.3": ..., ...}, ...], "final": {...}}`` with
 ``null`` where a metric is not available (e.g. forecasting metrics when recall never reaches 80 %).
+``--device`` and ``--precision`` choose where the forward pass runs and whether it autocasts to bf16
+(`minidetra.devices`); the outputs are cast to fp32 before they become the metrics' numpy arrays (numpy has no
+bf16, and the metrics compare distances in metres with thresholds), and the metrics run on the CPU.
 
 Extensions of that JSON (keys added, none renamed): ``--timing`` adds ``"cum_time_ms"`` to every row (the forward
 time until that block's output, `minidetra.anytime`) and a ``"timing"`` entry (threads, scenes); ``--baselines``
@@ -33,6 +37,8 @@ from minidetra.atomic import write_text_atomic
 from minidetra.checkpoint import load_model
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.data.io import MANIFEST_NAME, DataError
+from minidetra.devices import add_device_options, as_fp32, autocast_forward, check_precision, resolve_device, \
+    to_device
 from minidetra.errors import UsageError
 from minidetra.map.lane_graph import LaneGraphTransform
 from minidetra.metrics import evaluate_blocks, format_table
@@ -43,8 +49,8 @@ TARGET_KEYS = ("boxes", "futures", "future_valid", "dynamic", "history")   # wha
 
 @torch.no_grad()
 def predict_split(model: torch.nn.Module, dataset: SceneDataset, batch_size: int = 4,
-                  progress: bool = False) -> tuple[list[list[dict]], list[dict]]:
-    """Run `model` over every scene of `dataset`.
+                  progress: bool = False, precision: str = "fp32") -> tuple[list[list[dict]], list[dict]]:
+    """Run `model` over every scene of `dataset`, on the model's device, in `precision` ("fp32" or "bf16").
 
     Returns:
         predictions[i][s]: block i's prediction dict of scene s (boxes (N', 5), scores (N',), traj (N', F, Tf, 3),
@@ -54,12 +60,14 @@ def predict_split(model: torch.nn.Module, dataset: SceneDataset, batch_size: int
     from tqdm import tqdm
 
     model.eval()
+    device = next(model.parameters()).device
     per_batch, targets = [], []
     starts = range(0, len(dataset), batch_size)
     for start in tqdm(starts, desc="evaluate", unit="batch", disable=not progress):
         scenes = [dataset[i] for i in range(start, min(start + batch_size, len(dataset)))]
-        outputs = model(collate_scenes(scenes))
-        per_batch.append(predictions_from_output(outputs))
+        with autocast_forward(model, device, precision):
+            outputs = model(to_device(collate_scenes(scenes), device))
+        per_batch.append(predictions_from_output(as_fp32(outputs)))        # metrics in fp32 (module docstring)
         targets += [{k: s[k] for k in TARGET_KEYS} for s in scenes]
     return merge_batches(per_batch), targets
 
@@ -81,7 +89,7 @@ def scene_transform(cfg, world, rotate_deg: float = 0.0):
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tiny", split: str = "val",
                         batch_size: int = 4, progress: bool = False, baselines: bool = False,
                         timing: bool = False, bootstrap: int = 0, bootstrap_seed: int = 0,
-                        rotate_deg: float = 0.0) -> dict:
+                        rotate_deg: float = 0.0, device: str | torch.device = "cpu", precision: str = "fp32") -> dict:
     """Load a checkpoint, predict a split and compute every block's metrics (`evaluate_blocks`' dict).
 
     baselines: also score the baselines of `minidetra.baselines` (key "baselines").
@@ -89,13 +97,19 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tin
     rotate_deg: rotate every scene about the ego by this angle first (`scene_transform`; key "rotation_deg").
     bootstrap: R > 0 adds 95 % intervals ("ci") to every row from R resamples of the scenes drawn with
     `bootstrap_seed` (0 here, so the plain dict of SPEC §8 stays the default of the Python API; the CLI uses 1000).
+    device, precision: where the forward pass runs and in which precision (`minidetra.devices`); `timing` measures
+    the CPU only.
     """
-    model, cfg, _ = load_model(checkpoint)
+    device = resolve_device(device) if isinstance(device, str) else device
+    check_precision(precision, device)
+    if timing and (device.type != "cpu" or precision != "fp32"):
+        raise UsageError("--timing measures the fp32 forward pass on the CPU; leave out --device and --precision")
+    model, cfg, _ = load_model(checkpoint, device)
     dataset = SceneDataset(data_dir, split)
     if len(dataset) == 0:
         raise DataError(Path(data_dir) / MANIFEST_NAME, f"split '{split}' holds no scenes; nothing to evaluate")
     dataset.transform = scene_transform(cfg, dataset.world, rotate_deg)
-    predictions, targets = predict_split(model, dataset, batch_size, progress)
+    predictions, targets = predict_split(model, dataset, batch_size, progress, precision)
     results = evaluate_blocks(predictions, targets, cfg, bootstrap=bootstrap, seed=bootstrap_seed)
     if rotate_deg:
         results["rotation_deg"] = rotate_deg
@@ -120,7 +134,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, progress=True,
                                   baselines=args.baselines, timing=args.timing, bootstrap=args.bootstrap,
-                                  bootstrap_seed=args.bootstrap_seed, rotate_deg=args.rotate)
+                                  bootstrap_seed=args.bootstrap_seed, rotate_deg=args.rotate, device=args.device,
+                                  precision=args.precision)
     print(format_table(results))
     if args.timing:
         t = results["timing"]
@@ -156,4 +171,5 @@ def add_evaluate_parser(sub: argparse._SubParsersAction) -> None:
                    help="random seed of the bootstrap resamples (default 0)")
     p.add_argument("--rotate", type=float, default=0.0, metavar="DEG",
                    help="rotate every scene about the ego by DEG degrees before predicting (default 0)")
+    add_device_options(p)
     p.set_defaults(func=run_evaluate)

@@ -1,7 +1,8 @@
 """Training DeTra end to end in one stage (paper §3.3 "Learning", §4 "Implementation details"; SPEC §3, §8).
 
     python -m minidetra train --config {tiny,paper} --out RUN_DIR [--data DIR] [--steps N] [--resume]
-                              [--batch-size B] [--seed S]
+                              [--batch-size B] [--seed S] [--device cpu] [--precision fp32] [--workers 0]
+    torchrun --nproc_per_node W -m minidetra train ...        # W processes, data parallel (minidetra.distributed)
 
 One step: a batch of scenes -> `DeTra` -> L = L_init + sum_i (L_det^(i) + alpha L_for^(i)) (`total_loss`) ->
 backward -> gradient clipping -> AdamW step -> cosine learning-rate decay. What the run leaves in RUN_DIR:
@@ -19,6 +20,14 @@ dropout (the same generator; its state is checkpointed) and the order of the sce
 function of seed and step). Hence the same seed gives the same losses, and ``--resume`` continues exactly where
 the run stopped: the resumed steps produce the losses the uninterrupted run would have produced (on the same
 machine and thread count: float reductions are not bit-identical across thread counts).
+
+Beyond one CPU process (the default above; none of this changes it): ``--device`` and ``--precision``
+(`minidetra.devices`: bf16 autocasts the forward pass, the loss is computed in fp32); ``--workers W`` builds the
+batches (augmentation, lane graphs, collate) in W DataLoader processes -- the same batches, since each is a pure
+function of its step; ``torchrun`` runs data-parallel ranks (`minidetra.distributed`: each rank takes its share of the
+same global batches, the loss is the global batch's, only rank 0 writes RUN_DIR). Such runs reseed torch's generator
+before every step from (seed, step, rank) (`_reseed_dropout`): a CUDA generator is not in the checkpoint, and ranks
+must not draw the same dropout masks; a resumed run then draws the masks it would have drawn.
 
 A non-finite loss term or gradient norm stops training with a `TrainingError` naming the step and the term;
 nothing after the last good checkpoint is saved. A checkpoint that cannot be written (a full disk) stops it too,
@@ -42,7 +51,7 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import torch
 from torch import nn
@@ -52,6 +61,9 @@ from minidetra.checkpoint import read_checkpoint, restore_training_state, save_c
 from minidetra.config import Config, TrainConfig, get_config, to_dict
 from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.devices import add_device_options, as_fp32, autocast_forward, check_precision, resolve_device, \
+    to_device
+from minidetra.distributed import Ranks, data_parallel, process_group, rank_from_environment
 from minidetra.errors import Interrupted, MinidetraError, UsageError
 from minidetra.losses import total_loss
 from minidetra.map.lane_graph import LaneGraphTransform
@@ -105,10 +117,10 @@ def batch_indices(step: int, num_scenes: int, batch_size: int, seed: int) -> lis
 class SceneCache:
     """The training scenes, loaded once and kept in memory, and the batches made of them.
 
-    `batch(indices, step)` augments each scene (when `augment` is given) with the seed (train seed, step,
-    position in the batch) -- a pure function of the step, so a resumed run sees the same augmented batches --
-    then builds its lane graph (`lane_graph`, e.g. `LaneGraphTransform`) and collates. Without augmentation the
-    lane graphs are cached too.
+    `batch(indices, step, first)` augments each scene (when `augment` is given) with the seed (train seed, step,
+    position in the batch; `first` is the position of indices[0], for a rank's share of a global batch) -- a pure
+    function of the step, so a resumed run sees the same augmented batches -- then builds its lane graph
+    (`lane_graph`, e.g. `LaneGraphTransform`) and collates. Without augmentation the lane graphs are cached too.
     """
 
     def __init__(self, dataset: SceneDataset, lane_graph: Callable[[dict], dict], limit: int | None = None,
@@ -138,8 +150,24 @@ class SceneCache:
             return cached
         return self.lane_graph(self.augment(cached, (self.seed, step, position)))
 
-    def batch(self, indices: list[int], step: int = 0) -> dict[str, Any]:
-        return collate_scenes([self.scene(i, step, k) for k, i in enumerate(indices)])
+    def batch(self, indices: list[int], step: int = 0, first: int = 0) -> dict[str, Any]:
+        return collate_scenes([self.scene(i, step, first + k) for k, i in enumerate(indices)])
+
+
+class StepBatches(torch.utils.data.Dataset):
+    """Item `step`: this rank's share of the global batch of `step` (`batch_indices`), augmented and collated by
+    `SceneCache.batch` -- what a DataLoader worker builds with ``--workers``. A pure function of the step."""
+
+    def __init__(self, scenes: SceneCache, tc: TrainConfig, ranks: Ranks) -> None:
+        # only the rank's place: a worker process need not (and cannot) receive the process group or the device
+        self.scenes, self.tc, self.ranks = scenes, tc, Ranks(ranks.rank, ranks.world)
+
+    def __len__(self) -> int:
+        return self.tc.steps
+
+    def __getitem__(self, step: int) -> dict[str, Any]:
+        indices, first = self.ranks.share(batch_indices(step, len(self.scenes), self.tc.batch_size, self.tc.seed))
+        return self.scenes.batch(indices, step, first)
 
 
 def first_non_finite(terms: dict[str, torch.Tensor]) -> str | None:
@@ -157,7 +185,8 @@ def _log_record(step: int, lr: float, grad_norm: float, elapsed: float, terms: d
 
 
 def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", resume: bool = False,
-          stop_after: int | None = None, num_scenes: int | None = None, progress: bool = True) -> list[dict]:
+          stop_after: int | None = None, num_scenes: int | None = None, progress: bool = True,
+          device: str | torch.device = "cpu", workers: int = 0) -> list[dict]:
     """Train (or resume) a run; returns the log records written by this call.
 
     Args:
@@ -169,17 +198,33 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
             and for splitting a long run; the schedule still runs to ``cfg.train.steps``.
         num_scenes: use only the first scenes of the split (overfitting checks).
         progress: show the tqdm bar.
+        device: "cpu", "cuda", "mps", "auto" (`minidetra.devices.resolve_device`) or a torch.device; the precision
+            is the config's (`TrainConfig.precision`).
+        workers: DataLoader worker processes that build the batches (0: this process).
+    Under ``torchrun`` every rank calls this with the same arguments and trains its share (`minidetra.distributed`);
+    every rank uses rank 0's `cfg`, and only rank 0 touches RUN_DIR.
     Raises:
         TrainingError on a non-finite loss or gradient, or a run folder that does not fit the request (another
         training holds it, it holds a run and resume is off, or it has nothing to resume);
-        TrainingInterrupted after SIGINT / SIGTERM, once the step under way is finished and saved.
+        TrainingInterrupted after SIGINT / SIGTERM, once the step under way is finished and saved;
+        UsageError for a device this machine lacks, or a batch that the ranks cannot share evenly.
     """
+    device = resolve_device(device) if isinstance(device, str) else device
+    check_precision(cfg.train.precision, device)
+    if workers < 0:
+        raise UsageError("--workers must be >= 0")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    with _run_lock(out), _stop_requests() as stop:
-        scenes = _training_scenes(cfg, data_dir, num_scenes)       # first: a bad --data leaves nothing behind
-        run = _open_run(cfg, out, resume)
-        return _train_loop(cfg, out, run, scenes, stop_after, progress, stop)
+    with process_group(device) as ranks:                            # one process: Ranks(), and nothing happens
+        cfg = ranks.from_main(lambda: cfg)
+        if cfg.train.batch_size % ranks.world:
+            raise UsageError(f"--batch-size {cfg.train.batch_size} cannot be shared by {ranks.world} processes; "
+                             f"use a multiple of {ranks.world}")
+        if ranks.main:
+            out.mkdir(parents=True, exist_ok=True)
+        with _run_lock(out) if ranks.main else contextlib.nullcontext(), _stop_requests(ranks.world == 1) as stop:
+            scenes = _training_scenes(cfg, data_dir, num_scenes)   # first: a bad --data leaves nothing behind
+            run = _open_run(cfg, out, resume, ranks)
+            return _train_loop(cfg, out, run, scenes, stop_after, progress and ranks.main, stop, workers)
 
 
 class TrainingInterrupted(Interrupted, TrainingError):
@@ -227,17 +272,19 @@ def _process_alive(pid: int) -> bool:
 
 
 @contextlib.contextmanager
-def _stop_requests():
+def _stop_requests(second_stops_at_once: bool = True):
     """SIGINT (Ctrl-C) and SIGTERM set a flag that the loop reads between steps, so an interruption never lands
     in the middle of a step (where dropout RNG, BatchNorm statistics and weights would belong to different
-    steps). A second Ctrl-C stops at once. Outside the main thread (no signal handlers there) nothing changes."""
+    steps). A second Ctrl-C stops at once -- except under torchrun (`second_stops_at_once` False), whose workers
+    receive every Ctrl-C twice: from the terminal and forwarded by torchrun. Outside the main thread (no signal
+    handlers there) nothing changes."""
     stop: dict[str, int | None] = {"signal": None}
     if threading.current_thread() is not threading.main_thread():
         yield stop
         return
 
     def request(signum, _frame):
-        if stop["signal"] is not None and signum == signal.SIGINT:
+        if stop["signal"] is not None and signum == signal.SIGINT and second_stops_at_once:
             raise KeyboardInterrupt
         stop["signal"] = signum
 
@@ -251,39 +298,52 @@ def _stop_requests():
 
 @dataclasses.dataclass
 class _Run:
-    """What `_open_run` sets up: the seeded (or restored) model, optimiser and schedule, and the step to start."""
+    """What `_open_run` sets up: the seeded (or restored) model, optimiser and schedule, and the step to start;
+    `forward` is what the step calls (the model itself, or its DDP wrapper) and `ranks` where this process stands."""
     model: nn.Module
     optimizer: torch.optim.Optimizer
     scheduler: Any
     start: int
+    forward: nn.Module
+    ranks: Ranks
 
 
-def _open_run(cfg: Config, out: Path, resume: bool) -> _Run:
+def _open_run(cfg: Config, out: Path, resume: bool, ranks: Ranks) -> _Run:
     """Check the run folder against the request, build the model (seeded: the same seed gives the same initial
-    weights) and restore it on resume; trim the log to the resumed step (a crash may have logged steps after the
-    checkpoint)."""
+    weights) on the device and restore it on resume; trim the log to the resumed step (a crash may have logged
+    steps after the checkpoint). Only rank 0 reads and writes the folder; it hands the checkpoint to the others."""
+    stored = ranks.from_main(lambda: _stored_run(cfg, out, resume))
+    torch.manual_seed(cfg.train.seed)
+    model, forward = data_parallel(DeTra(cfg.model).to(ranks.device), ranks)
+    optimizer = build_optimizer(model, cfg.train)
+    scheduler = cosine_schedule(optimizer, cfg.train.steps)
+    start = 0
+    if stored is not None:
+        start = restore_training_state(out / LAST_NAME, stored, model, optimizer, scheduler)
+    if ranks.main:
+        if not resume:
+            write_text_atomic(out / CONFIG_NAME, json.dumps(to_dict(cfg), indent=2))
+        log_path = out / LOG_NAME
+        old = _read_log(log_path) if resume and log_path.exists() else []
+        write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
+    return _Run(model, optimizer, scheduler, start, forward, ranks)
+
+
+def _stored_run(cfg: Config, out: Path, resume: bool) -> dict | None:
+    """The checkpoint to resume (read, and checked to hold a run of `cfg`), or None for a new run; a run folder that
+    does not fit the request is a `TrainingError`."""
     last = out / LAST_NAME
     if resume and not last.is_file():
         raise TrainingError(f"{last}: nothing to resume (no last.pt in the run folder)")
     if not resume and last.exists():
         raise TrainingError(f"{out}: already holds a run ({LAST_NAME}); pass --resume or choose a new --out")
-    torch.manual_seed(cfg.train.seed)
-    model = DeTra(cfg.model)
-    optimizer = build_optimizer(model, cfg.train)
-    scheduler = cosine_schedule(optimizer, cfg.train.steps)
-    start = 0
-    if resume:
-        data = read_checkpoint(last)
-        if data["config"] != cfg:
-            raise TrainingError(f"{last}: the run was trained with another config; resume it with the same "
-                                f"--config/--steps/--batch-size/--seed")
-        start = restore_training_state(last, data, model, optimizer, scheduler)
-    else:
-        write_text_atomic(out / CONFIG_NAME, json.dumps(to_dict(cfg), indent=2))
-    log_path = out / LOG_NAME
-    old = _read_log(log_path) if resume and log_path.exists() else []
-    write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
-    return _Run(model, optimizer, scheduler, start)
+    if not resume:
+        return None
+    data = read_checkpoint(last)
+    if data["config"] != cfg:
+        raise TrainingError(f"{last}: the run was trained with another config; resume it with the same "
+                            f"--config/--steps/--batch-size/--seed/--precision")
+    return data
 
 
 def _read_log(path: Path) -> list[dict]:
@@ -317,8 +377,12 @@ def _training_scenes(cfg: Config, data_dir: str | Path, num_scenes: int | None) 
 def _train_step(cfg: Config, run: _Run, batch: dict, step: int, last: Path) -> tuple[float, float, dict]:
     """One optimisation step; returns (learning rate used, gradient norm, loss terms). Stops on non-finite values
     before the weights change."""
-    run.model.train()
-    loss, terms = total_loss(run.model(batch), batch, cfg)
+    run.forward.train()
+    with autocast_forward(run.model, run.ranks.device, cfg.train.precision):   # fp32: nothing at all
+        outputs = run.forward(batch)                                         # the model, or its DDP wrapper
+    # the loss in fp32 and outside autocast (minidetra.devices), of the whole global batch (minidetra.distributed;
+    # in one process: these very outputs and this batch)
+    loss, terms = total_loss(*run.ranks.whole_batch(as_fp32(outputs), batch), cfg)
     bad = first_non_finite(terms)
     if bad is not None:
         raise TrainingError(f"step {step + 1}: loss term '{bad}' is {float(terms[bad])}; stopping "
@@ -335,15 +399,51 @@ def _train_step(cfg: Config, run: _Run, batch: dict, step: int, last: Path) -> t
     return lr, grad_norm, terms
 
 
+def _batches(cfg: Config, scenes: SceneCache, ranks: Ranks, start: int, end: int, workers: int) -> Iterator[dict]:
+    """This rank's share of the batches of steps start .. end - 1, in order: built in this process when `workers` is
+    0, else by that many DataLoader worker processes (the same batches: each is a pure function of its step)."""
+    batches = StepBatches(scenes, cfg.train, ranks)
+    if workers == 0:
+        return (batches[step] for step in range(start, end))
+    # generator: the loader draws its workers' seeds from its own generator, not from torch's, which dropout reads
+    loader = torch.utils.data.DataLoader(batches, batch_size=None, sampler=range(start, end), num_workers=workers,
+                                         collate_fn=_as_is, worker_init_fn=_ignore_interrupts,
+                                         pin_memory=ranks.device.type == "cuda",
+                                         generator=torch.Generator().manual_seed(cfg.train.seed))
+    return iter(loader)
+
+
+def _as_is(batch: dict) -> dict:
+    """The DataLoader's collate: the item already is a collated batch."""
+    return batch
+
+
+def _ignore_interrupts(_worker: int) -> None:
+    """Ctrl-C reaches every process of the terminal; the workers leave it to the main process, which stops between
+    two steps (`_stop_requests`) and then ends them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _reseed_dropout(cfg: Config, ranks: Ranks, step: int) -> None:
+    """Outside the default run (one process on the CPU), seed torch's generator -- which dropout draws from -- with
+    (seed, step, rank) before every step (module docstring). The default run keeps its one checkpointed generator."""
+    if ranks.world > 1 or ranks.device.type != "cpu":
+        torch.manual_seed(((cfg.train.seed * 1_000_003 + step) * 4_099 + ranks.rank) % 2 ** 63)
+
+
 def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_after: int | None, progress: bool,
-                stop: dict) -> list[dict]:
+                stop: dict, workers: int = 0) -> list[dict]:
     """Steps run.start .. end: log every `log_every`, checkpoint every `ckpt_every` and at the end; a stop request
-    (`_stop_requests`) is honoured between steps: save, then raise `TrainingInterrupted`."""
+    (`_stop_requests`, on any rank) is honoured between steps: save, then raise `TrainingInterrupted`. Only rank 0
+    writes the log and the checkpoints."""
     from tqdm import tqdm
 
     tc = cfg.train
     last = out / LAST_NAME
     end = tc.steps if stop_after is None else min(tc.steps, run.start + stop_after)
+    ranks = run.ranks
+    batches = _batches(cfg, scenes, ranks, run.start, end, workers)
+    stopping = False
     records: list[dict] = []
     running = None
     t0 = time.perf_counter()
@@ -357,6 +457,8 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
     def save(path: Path) -> None:
         """Checkpoint the steps done; a failed write (full disk) stops training, saying what last.pt holds."""
         nonlocal saved
+        if not ranks.main:
+            return
         try:
             save_checkpoint(path, run.model, cfg, done, run.optimizer, run.scheduler)
         except WriteError as err:
@@ -365,13 +467,16 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
             saved = done
 
     # the log unbuffered: a record is on disk once written, and a failed append raises once, here, not again
-    # when the file is closed
+    # when the file is closed. Ranks other than 0 append to os.devnull.
     with tqdm(total=tc.steps, initial=run.start, desc="train", unit="step", disable=not progress,
-              dynamic_ncols=True) as bar, (out / LOG_NAME).open("ab", buffering=0) as log:
+              dynamic_ncols=True) as bar, (out / LOG_NAME if ranks.main else Path(os.devnull)).open(
+                  "ab", buffering=0) as log:
         for step in range(run.start, end):
-            if stop["signal"] is not None:
+            stopping = ranks.any(stop["signal"] is not None)
+            if stopping:
                 break
-            batch = scenes.batch(batch_indices(step, len(scenes), tc.batch_size, tc.seed), step)
+            _reseed_dropout(cfg, ranks, step)
+            batch = to_device(next(batches), ranks.device)
             lr, grad_norm, terms = _train_step(cfg, run, batch, step, last)
             done = step + 1
             running = float(terms["total"]) if running is None else 0.9 * running + 0.1 * float(terms["total"])
@@ -392,8 +497,9 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
                 save(last)
     if done > run.start and done % tc.ckpt_every != 0:
         save(last)
-    if stop["signal"] is not None and done < end:
-        raise TrainingInterrupted(f"interrupted at step {done} of {tc.steps} ({signal.Signals(stop['signal']).name}); "
+    if (stopping or stop["signal"] is not None) and done < end:
+        why = signal.Signals(stop["signal"]).name if stop["signal"] is not None else "stopped on another rank"
+        raise TrainingInterrupted(f"interrupted at step {done} of {tc.steps} ({why}); "
                                   f"{last} holds it: resume with --resume")
     return records
 
@@ -402,16 +508,23 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
 # command line (registered in minidetra.cli)
 # ------------------------------------------------------------------------------------------------------------
 def config_from_args(args: argparse.Namespace) -> Config:
-    """The preset named by --config with the --steps / --batch-size / --seed overrides applied."""
+    """The preset named by --config with the --steps / --batch-size / --seed / --precision overrides applied."""
     cfg = get_config(args.config)
-    changes = {k: v for k, v in (("steps", args.steps), ("batch_size", args.batch_size), ("seed", args.seed))
-               if v is not None}
+    changes = {k: v for k, v in _train_overrides(args) if v is not None}
     for name, value in changes.items():
+        if name == "precision":
+            continue
         if value < (0 if name == "seed" else 1):
             raise UsageError(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'seed' else '>= 1'}")
     if changes.get("seed", 0) > MAX_SEED:
         raise UsageError(f"--seed must be <= {MAX_SEED} (2**32 - 1)")
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **changes)) if changes else cfg
+
+
+def _train_overrides(args: argparse.Namespace) -> tuple[tuple[str, Any], ...]:
+    """(TrainConfig field, command-line value or None) of the options that change the config."""
+    return (("steps", args.steps), ("batch_size", args.batch_size), ("seed", args.seed),
+            ("precision", getattr(args, "precision", None)))
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -426,12 +539,16 @@ def run_train(args: argparse.Namespace) -> int:
                                 f"not {cfg.model.name}")
         # flags left out on resume mean "as stored"
         cfg = dataclasses.replace(stored, train=dataclasses.replace(
-            stored.train, **{k: getattr(cfg.train, k) for k, v in
-                             (("steps", args.steps), ("batch_size", args.batch_size), ("seed", args.seed))
-                             if v is not None}))
-    records = train(cfg, args.out, args.data, resume=args.resume)
-    final = f"; last loss {records[-1]['total']:.4f}" if records else ""
-    print(f"trained {cfg.model.name} to step {cfg.train.steps} in {args.out}{final}")
+            stored.train, **{k: getattr(cfg.train, k) for k, v in _train_overrides(args) if v is not None}))
+    try:
+        records = train(cfg, args.out, args.data, resume=args.resume, device=args.device, workers=args.workers)
+    except MinidetraError as err:
+        if rank_from_environment() != 0:                    # every rank stops; rank 0 alone says why
+            return err.exit_code if isinstance(err, Interrupted) else 1
+        raise
+    if rank_from_environment() == 0:
+        final = f"; last loss {records[-1]['total']:.4f}" if records else ""
+        print(f"trained {cfg.model.name} to step {cfg.train.steps} in {args.out}{final}")
     return 0
 
 
@@ -446,4 +563,7 @@ def add_train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=None, help="scenes per batch (default: the preset's)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")
     p.add_argument("--resume", action="store_true", help="continue RUN_DIR/last.pt exactly where it stopped")
+    add_device_options(p, precision_default=None)
+    p.add_argument("--workers", type=int, default=0,
+                   help="DataLoader processes that build the batches (default 0: this process)")
     p.set_defaults(func=run_train)

@@ -10,6 +10,7 @@ import minidetra.train as train_mod
 from minidetra.checkpoint import read_checkpoint
 from minidetra.cli import main
 from minidetra.config import tiny
+from minidetra.errors import UsageError
 from minidetra.metrics.evaluate import RESULT_KEYS
 from minidetra.train import LAST_NAME, LOG_NAME, TrainingError, batch_indices, train
 
@@ -361,3 +362,30 @@ def test_a_log_that_cannot_be_appended_to_stops_training_with_one_line(tmp_path,
     assert str(err.value) == (f"{run / LOG_NAME}: cannot append to it ({NO_SPACE}); training stopped after step 1 "
                               f"(no checkpoint was saved)")
     assert not (run / ".lock").exists()
+
+
+def test_dataloader_workers_give_the_same_training(tmp_path):
+    """`--workers 2`: the batches (rotation augmentation, lane graphs, collate) are built in 2 DataLoader processes,
+    each batch a pure function of its step, so the losses and weights are those of the in-process default."""
+    cfg = small_config(steps=3)
+    runs = [train(cfg, tmp_path / str(workers), DATA, num_scenes=4, progress=False, workers=workers)
+            for workers in (0, 2)]
+    strip = [[{k: v for k, v in r.items() if k != "elapsed_s"} for r in run] for run in runs]
+    assert strip[0] == strip[1]
+    a, b = (read_checkpoint(tmp_path / str(workers) / LAST_NAME)["model"] for workers in (0, 2))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    with pytest.raises(UsageError, match="--workers"):
+        train(cfg, tmp_path / "bad", DATA, workers=-1, progress=False)
+
+
+def test_train_command_takes_precision_into_the_config_and_keeps_it_on_resume(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=2))
+    run = tmp_path / "run"
+    args = ["train", "--config", "tiny", "--out", str(run), "--data", str(DATA)]
+    assert main(args + ["--precision", "bf16"]) == 0
+    assert read_checkpoint(run / LAST_NAME)["config"].train.precision == "bf16"
+    assert json.loads((run / "config.json").read_text())["train"]["precision"] == "bf16"
+    assert main(args + ["--resume"]) == 0                                 # left out on resume: as stored
+    assert main(args + ["--resume", "--precision", "fp32"]) == 1          # another precision: another run
+    assert "another config" in capsys.readouterr().err
+    assert tiny().train.precision == "fp32"                                # the presets' default

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
+from minidetra.devices import DEVICES, PRECISIONS
 from minidetra.errors import UsageError
 
 PRESETS = ("tiny", "paper")
@@ -70,9 +71,15 @@ def _model(args: argparse.Namespace) -> None:
 
 def _train(args: argparse.Namespace) -> None:
     from minidetra.benchmarks.train import bench_train, compare, print_compare, print_report
-    print("\n=== train", flush=True)
+    from minidetra.devices import check_precision, resolve_device
     threads, steps = args.threads or 2, args.steps or 5
-    print_report(bench_train(args.data, threads, steps, args.checkpoint))
+    device, precision = args.device or "cpu", args.precision or "fp32"
+    if args.compare is not None and (device, precision) != ("cpu", "fp32"):
+        raise UsageError("--compare times the fp32 CPU step of two revisions; leave out --device and --precision")
+    check_precision(precision, resolve_device(device))                 # one line before anything is printed
+    print("\n=== train", flush=True)
+    where = {} if (device, precision) == ("cpu", "fp32") else {"device": device, "precision": precision}
+    print_report(bench_train(args.data, threads, steps, args.checkpoint, **where))
     if args.compare is not None:
         print_compare(compare(args.compare, args.data, threads, steps), threads, steps)
 
@@ -100,7 +107,7 @@ SUITES: dict[str, Suite] = {
     "encoders": Suite(_encoders, ("threads", "repeats", "preset", "no_backward")),
     "attention": Suite(_attention, ("threads", "repeats", "preset", "no_memory", "memory_budget_gb")),
     "model": Suite(_model, ("threads", "preset", "checkpoint")),
-    "train": Suite(_train, ("threads", "steps", "checkpoint", "compare")),
+    "train": Suite(_train, ("threads", "steps", "checkpoint", "compare", "device", "precision")),
     "metrics": Suite(_metrics, ("threads", "scenes", "blocks", "queries")),
     "data": Suite(_data, ("scenes", "batch")),
 }
@@ -140,6 +147,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--blocks", type=int, metavar="N", help="blocks of predictions scored (metrics; default 4)")
     p.add_argument("--queries", type=int, metavar="N", help="detections per scene and block (metrics; default 32)")
     p.add_argument("--batch", type=int, metavar="N", help="scenes loaded and collated per call (data; default 8)")
+    p.add_argument("--device", choices=DEVICES, help="where to time the training step: auto, cpu (default), cuda, "
+                                                     "mps (train)")
+    p.add_argument("--precision", choices=PRECISIONS, help="fp32 (default) or bf16 autocast (train)")
     p.set_defaults(func=run_bench)
 
 

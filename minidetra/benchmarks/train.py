@@ -1,6 +1,7 @@
 """Where the time of one `tiny` training step goes.
 
     python -m minidetra bench train [--data DIR] [--threads 2] [--steps 5] [--checkpoint CKPT] [--compare REV]
+                                    [--device cpu] [--precision fp32]
 
 Prints, for the real training step of `minidetra.train` (a batch of the preset's size, augmented as in
 training, forward, loss, backward, gradient clipping, AdamW, schedule):
@@ -20,6 +21,10 @@ training, forward, loss, backward, gradient clipping, AdamW, schedule):
   for git revision REV, checked out in a temporary worktree, and for the working tree, alternately (A B A B) in
   fresh processes, and the ratio of their scenes/s. This machine's absolute speed drifts between runs; a ratio
   measured side by side does not.
+
+``--device`` and ``--precision`` time the step where and as `train --device/--precision` runs it
+(`minidetra.devices`: bf16 autocasts the forward pass, the loss stays fp32); the matmul rate is then the device's at
+that precision (bf16 products for bf16), and on a GPU every stamp waits for the device (`torch.cuda.synchronize`).
 
 ``--checkpoint`` starts from trained weights: a trained header keeps many overlapping boxes near each car, so NMS
 and matching cost more than with the untrained weights of the default.
@@ -70,10 +75,19 @@ print(json.dumps({"step_s": sorted(times)[len(times) // 2], "batch_size": bs}))
 """
 
 
-def matmul_rate(threads: int, n: int = 2048, repeats: int = 3) -> float:
-    """This machine's fp32 matrix-product rate (GFLOP/s) at `threads` threads: best of `repeats` n x n products."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
+def matmul_rate(threads: int, n: int = 2048, repeats: int = 3, device: torch.device | str = "cpu",
+                precision: str = "fp32") -> float:
+    """This machine's matrix-product rate (GFLOP/s) at `threads` threads on `device`, in fp32 or bf16: best of
+    `repeats` n x n products (`torch.utils.benchmark` waits for a GPU)."""
+    dtype = torch.bfloat16 if precision == "bf16" else torch.float32
+    a, b = (torch.randn(n, n, device=device, dtype=dtype) for _ in range(2))
     return 2 * n ** 3 / time_call(lambda: a @ b, runs=repeats, threads=threads).min / 1e9
+
+
+def _wait(device: torch.device) -> None:
+    """Wait for the device to finish its queued work (a GPU computes asynchronously), before a time stamp."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
 
 
 def _stage_modules(model: torch.nn.Module) -> list[tuple[str, torch.nn.Module]]:
@@ -91,14 +105,17 @@ def _stage_modules(model: torch.nn.Module) -> list[tuple[str, torch.nn.Module]]:
 class StageClock:
     """Forward pre-hooks that stamp the start of every stage; `durations()` turns one forward into seconds."""
 
-    def __init__(self, model: torch.nn.Module) -> None:
+    def __init__(self, model: torch.nn.Module, device: torch.device = torch.device("cpu")) -> None:
         self.stamps: list[tuple[str, float]] = []
         self.handles = []
+        self.device = device
         for name, module in _stage_modules(model):
-            self.handles.append(module.register_forward_pre_hook(
-                lambda _m, _a, name=name: self.stamps.append((name, time.perf_counter()))))
-        self.handles.append(model.register_forward_hook(
-            lambda _m, _a, _o: self.stamps.append(("end", time.perf_counter()))))
+            self.handles.append(module.register_forward_pre_hook(lambda _m, _a, name=name: self.stamp(name)))
+        self.handles.append(model.register_forward_hook(lambda _m, _a, _o: self.stamp("end")))
+
+    def stamp(self, name: str) -> None:
+        _wait(self.device)
+        self.stamps.append((name, time.perf_counter()))
 
     def durations(self) -> dict[str, float]:
         """Seconds per stage of the last forward pass (a stage ends where the next one starts)."""
@@ -111,18 +128,22 @@ class StageClock:
             handle.remove()
 
 
-def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path | None = None) -> dict:
+def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path | None = None,
+                device: str | torch.device = "cpu", precision: str = "fp32") -> dict:
     """Time `steps` training steps stage by stage (after one warm-up step) and count their FLOPs; the weights are
-    the seeded initial ones, or a tiny `checkpoint`'s."""
+    the seeded initial ones, or a tiny `checkpoint`'s; on `device`, in `precision` ("fp32" or "bf16")."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from minidetra.data.augment import SceneAugment
     from minidetra.data.dataset import SceneDataset
+    from minidetra.devices import as_fp32, autocast_forward, check_precision, resolve_device, to_device
     from minidetra.losses import total_loss
     from minidetra.map.lane_graph import LaneGraphTransform
     from minidetra.model.detra import DeTra
     from minidetra.train import SceneCache, batch_indices, build_optimizer, cosine_schedule
 
+    device = resolve_device(device) if isinstance(device, str) else device
+    check_precision(precision, device)
     torch.set_num_threads(threads)
     cfg = get_config("tiny")
     tc = cfg.train
@@ -131,6 +152,11 @@ def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path |
     if checkpoint is not None:
         from minidetra.checkpoint import load_model
         model.load_state_dict(load_model(checkpoint)[0].state_dict())
+    model.to(device)
+
+    def forward(batch: dict) -> dict:
+        with autocast_forward(model, device, precision):
+            return as_fp32(model(batch))                       # the loss in fp32, as in training
     optimizer = build_optimizer(model, tc)
     scheduler = cosine_schedule(optimizer, tc.steps)
     dataset = SceneDataset(data, "train")
@@ -139,36 +165,42 @@ def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path |
     for s in range(steps + 1):                                 # load every scene once, untimed
         for i in batch_indices(s, len(scenes), tc.batch_size, tc.seed):
             scenes.scene(i, s, 0)
-    clock = StageClock(model)
+    clock = StageClock(model, device)
+
+    def now() -> float:
+        _wait(device)
+        return time.perf_counter()
+
     per_step: list[dict[str, float]] = []
     for s in range(steps + 1):
-        t0 = time.perf_counter()
-        batch = scenes.batch(batch_indices(s, len(scenes), tc.batch_size, tc.seed), s)
-        t1 = time.perf_counter()
-        outputs = model(batch)
-        t2 = time.perf_counter()
+        t0 = now()
+        batch = to_device(scenes.batch(batch_indices(s, len(scenes), tc.batch_size, tc.seed), s), device)
+        t1 = now()
+        outputs = forward(batch)
+        t2 = now()
         loss, _ = total_loss(outputs, batch, cfg)
-        t3 = time.perf_counter()
+        t3 = now()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        t4 = time.perf_counter()
+        t4 = now()
         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
         optimizer.step()
         scheduler.step()
-        t5 = time.perf_counter()
+        t5 = now()
         row = {"data": t1 - t0, **clock.durations(), "loss": t3 - t2, "backward": t4 - t3, "optimiser": t5 - t4,
                "step": t5 - t0, "forward": t2 - t1}
         if s > 0:                                              # step 0 is the warm-up
             per_step.append(row)
     clock.remove()
     stages = {k: statistics.median(r[k] for r in per_step) for k in per_step[0]}
-    batch = scenes.batch(batch_indices(0, len(scenes), tc.batch_size, tc.seed), 0)
+    batch = to_device(scenes.batch(batch_indices(0, len(scenes), tc.batch_size, tc.seed), 0), device)
     with FlopCounterMode(display=False) as counter:
-        loss, _ = total_loss(model(batch), batch, cfg)
+        loss, _ = total_loss(forward(batch), batch, cfg)
         loss.backward()
     gflop = counter.get_total_flops() / 1e9
-    rate = matmul_rate(threads)
-    return {"threads": threads, "batch_size": tc.batch_size, "steps": steps, "stages_s": stages,
+    rate = matmul_rate(threads, device=device, precision=precision)
+    return {"threads": threads, "device": str(device), "precision": precision, "batch_size": tc.batch_size,
+            "steps": steps, "stages_s": stages,
             "scenes_per_s": tc.batch_size / stages["step"], "gflop_per_step": gflop,
             "gflop_per_s": gflop / stages["step"], "matmul_gflop_per_s": rate}
 
@@ -200,7 +232,8 @@ def compare(rev: str, data: Path, threads: int = 2, steps: int = 5, rounds: int 
 
 def print_report(result: dict) -> None:
     stages = result["stages_s"]
-    print(f"tiny training step, batch {result['batch_size']}, {result['threads']} thread(s), median of "
+    where = f"{result.get('device', 'cpu')} {result.get('precision', 'fp32')}"
+    print(f"tiny training step ({where}), batch {result['batch_size']}, {result['threads']} thread(s), median of "
           f"{result['steps']} steps: {stages['step']:.3f} s/step = {result['scenes_per_s']:.2f} scenes/s")
     forward = stages["forward"]
     for name, value in stages.items():
@@ -212,8 +245,8 @@ def print_report(result: dict) -> None:
     print(f"  {'forward (sum)':24s} {1000 * forward:8.1f} ms")
     print(f"GFLOP per step (forward + backward, FlopCounterMode): {result['gflop_per_step']:.1f}; "
           f"{result['gflop_per_s']:.1f} GFLOP/s = {100 * result['gflop_per_s'] / result['matmul_gflop_per_s']:.0f} % "
-          f"of this machine's fp32 matmul rate ({result['matmul_gflop_per_s']:.0f} GFLOP/s at "
-          f"{result['threads']} threads)")
+          f"of this machine's {result.get('precision', 'fp32')} matmul rate ({result['matmul_gflop_per_s']:.0f} "
+          f"GFLOP/s at {result['threads']} threads)")
 
 
 def print_compare(cmp: dict, threads: int, steps: int) -> None:
