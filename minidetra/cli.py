@@ -47,21 +47,9 @@ def _generate_one(job: tuple[str, int, int, WorldConfig]) -> dict:
 
 def _generate_all(jobs: list[tuple], workers: int, split: str) -> list[dict]:
     """Run the generation jobs (in `workers` processes) with a progress bar; the manifest entries in order."""
-    from tqdm import tqdm
+    from minidetra.workers import ordered_map
 
-    files: list[dict] = []
-    with tqdm(total=len(jobs), desc=f"generate {split}", unit="scene", file=sys.stderr) as bar:
-        if workers == 1:
-            for job in jobs:
-                files.append(_generate_one(job))
-                bar.update()
-        else:
-            import multiprocessing
-            with multiprocessing.get_context("spawn").Pool(workers) as pool:
-                for entry in pool.imap(_generate_one, jobs):     # imap keeps the order of the jobs
-                    files.append(entry)
-                    bar.update()
-    return files
+    return ordered_map(_generate_one, jobs, workers, f"generate {split}")
 
 
 def run_generate_data(args: argparse.Namespace) -> int:

@@ -100,21 +100,9 @@ def plan(log_dirs: Sequence[Path], every: int, num_sweeps: int, split: str | Non
 
 def _run_jobs(jobs: list[tuple], workers: int, progress: bool) -> list[dict]:
     """The records of every job, in job order, converted in `workers` processes."""
-    from tqdm import tqdm
+    from minidetra.workers import ordered_map
 
-    records = []
-    with tqdm(total=len(jobs), desc="convert-av2", unit="scene", file=sys.stderr, disable=not progress) as bar:
-        if workers == 1:
-            for job in jobs:
-                records.append(_convert_job(job))
-                bar.update()
-        else:
-            import multiprocessing
-            with multiprocessing.get_context("spawn").Pool(workers) as pool:
-                for record in pool.imap(_convert_job, jobs):
-                    records.append(record)
-                    bar.update()
-    return records
+    return ordered_map(_convert_job, jobs, workers, "convert-av2", progress)
 
 
 def _sources(records: list[dict], skipped: list[dict], logs: list[dict], every: int, world: WorldConfig) -> dict:
