@@ -31,7 +31,6 @@ import functools
 import json
 import os
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Sequence
