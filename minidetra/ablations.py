@@ -266,10 +266,10 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
         missing = [f"{job[0]} seed {job[7]}" for job, row in found if row is None]
     elif jobs == 1:
         rows = [report(run_variant(job)) for job in work]
-    else:
-        import multiprocessing
-        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
-            rows = [report(row) for row in pool.imap(run_variant, work)]     # imap keeps the order of the work
+    else:                                                # each variant in a process of its own (one thread)
+        from minidetra.workers import run_each
+        rows = run_each(run_variant, work, jobs, name=lambda job: f"{job[0]} seed {job[7]}", on_result=report,
+                        resume_hint="run the same command again to go on from there")
     results = {"steps": steps, "seed": seeds[0], "seeds": list(seeds), "variant_seeds": k, "data": str(data),
                "val_data": str(val_data), "split": split,
                "batch_size": get_config("tiny").train.batch_size, "jobs": jobs,

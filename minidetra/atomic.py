@@ -3,8 +3,10 @@
 Every file minidetra writes -- scenes and the manifest (`minidetra.data.io`), checkpoints (`minidetra.checkpoint`),
 the evaluation JSON, the README tables (`minidetra.report`), ablation results -- goes through `atomic_write`:
 the bytes go to ``<file>.tmp`` beside the file, and only a complete, closed temporary file is renamed over it
-(`os.replace`, atomic on one file system). When anything goes wrong on the way -- a full disk, no permission,
-Ctrl-C -- the temporary file is removed and the previous file, if any, stays as it was.
+(`os.replace`, atomic on one file system) once its bytes are on the disk (`os.fsync`; then the folder's entry),
+so that even a power cut leaves the old file or the new one, never a torn one. When anything goes wrong on the
+way -- a full disk, no permission, Ctrl-C -- the temporary file is removed and the previous file, if any, stays
+as it was.
 
 A failed write is reported as a `WriteError`: one line naming the file and the reason the operating system gave,
 e.g. ``runs/a/last.pt: cannot write it (No space left on device); the previous file is kept``.
@@ -70,13 +72,31 @@ def atomic_write(path: str | os.PathLike,
     try:
         with open(tmp, "wb") as f:
             yield f
+            f.flush()
+            os.fsync(f.fileno())                          # the bytes on the disk before the name points at them
         os.replace(tmp, path)
+        _sync_folder(path.parent)
     except BaseException as err:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
         if isinstance(err, (OSError, *failures)):
             raise WriteError(path, failure_reason(err), KEPT if path.exists() else NOTHING_LEFT) from None
         raise
+
+
+def _sync_folder(folder: Path) -> None:
+    """Make the rename itself durable (a power cut right after it keeps the new name). Where a folder cannot be
+    opened for that (Windows), the rename is still atomic, only not yet on the disk."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:

@@ -6,7 +6,7 @@ Commands (each is one `_add_<command>` function in `COMMANDS` that registers a s
     python -m minidetra generate-data --split {train,val,test} --scenes N --seed S --out DIR [--workers 1]
     python -m minidetra check-data DIR
     python -m minidetra render SCENE.npz --out PNG
-    python -m minidetra train --config {tiny,paper} --out RUN_DIR [--data DIR] [--resume]
+    python -m minidetra train --config {tiny,paper,av2} --out RUN_DIR [--data DIR] [--resume]
     python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json FILE]
     python -m minidetra bench [SUITE ...] [options]
     python -m minidetra ablate --out DIR [--variants NAME ...] [--steps N]
@@ -224,6 +224,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except Interrupted as err:                          # not a failure: the message says what was kept
         print(err, file=sys.stderr)
+        return Interrupted.exit_code
+    except KeyboardInterrupt:                           # a second Ctrl-C, or one a command does not handle
+        print(f"stopped at once (Ctrl-C) during {args.command}; files are written atomically, so each one is "
+              f"either as it was or complete", file=sys.stderr)
         return Interrupted.exit_code
     except MinidetraError as err:
         print(f"error: {err}", file=sys.stderr)

@@ -28,7 +28,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -86,6 +88,21 @@ def scene_transform(cfg, world, rotate_deg: float = 0.0):
     return lambda scene: lane_graph(rotate_scene(scene, angle, world.roi_half, world.sweep_dt))
 
 
+class RoIMismatchWarning(UserWarning):
+    """A checkpoint evaluated on data whose targets cover another region than its model sees."""
+
+
+def roi_mismatch(cfg, world, checkpoint: str | Path, data_dir: str | Path) -> str | None:
+    """A warning when the checkpoint's model sees another region than the data's targets cover (e.g. a `paper`
+    checkpoint, +-40 m, on the toy world's +-25.6 m): its detections outside the data's RoI count as false
+    positives, or the targets outside its grid as misses, so the metrics say little about the model."""
+    model_half, data_half = cfg.model.lidar.roi_half, world.roi_half
+    if abs(model_half - data_half) < 1e-6:
+        return None
+    return (f"{checkpoint} sees +-{model_half:g} m around the ego but the targets of {data_dir} lie within "
+            f"+-{data_half:g} m: its metrics here are not comparable to those on its own kind of data")
+
+
 def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tiny", split: str = "val",
                         batch_size: int = 4, progress: bool = False, baselines: bool = False,
                         timing: bool = False, bootstrap: int = 0, bootstrap_seed: int = 0,
@@ -109,8 +126,13 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tin
     if len(dataset) == 0:
         raise DataError(Path(data_dir) / MANIFEST_NAME, f"split '{split}' holds no scenes; nothing to evaluate")
     dataset.transform = scene_transform(cfg, dataset.world, rotate_deg)
+    mismatch = roi_mismatch(cfg, dataset.world, checkpoint, data_dir)
+    if mismatch:
+        warnings.warn(mismatch, RoIMismatchWarning, stacklevel=2)
     predictions, targets = predict_split(model, dataset, batch_size, progress, precision)
     results = evaluate_blocks(predictions, targets, cfg, bootstrap=bootstrap, seed=bootstrap_seed)
+    if mismatch:
+        results["warnings"] = [mismatch]
     if rotate_deg:
         results["rotation_deg"] = rotate_deg
     scenes = [dataset[i] for i in range(len(dataset))] if (timing or baselines) else []
@@ -132,10 +154,14 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if args.bootstrap < 0:
         raise UsageError("--bootstrap must be >= 0 (0 turns the intervals off)")
     start = time.perf_counter()
-    results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, progress=True,
-                                  baselines=args.baselines, timing=args.timing, bootstrap=args.bootstrap,
-                                  bootstrap_seed=args.bootstrap_seed, rotate_deg=args.rotate, device=args.device,
-                                  precision=args.precision)
+    with warnings.catch_warnings():                      # the CLI prints them as "warning: ..." lines below
+        warnings.simplefilter("ignore", RoIMismatchWarning)
+        results = evaluate_checkpoint(args.checkpoint, args.data, args.split, args.batch_size, progress=True,
+                                      baselines=args.baselines, timing=args.timing, bootstrap=args.bootstrap,
+                                      bootstrap_seed=args.bootstrap_seed, rotate_deg=args.rotate,
+                                      device=args.device, precision=args.precision)
+    for line in results.get("warnings", []):
+        print(f"warning: {line}", file=sys.stderr)
     print(format_table(results))
     if args.timing:
         t = results["timing"]

@@ -1,6 +1,6 @@
 """Training DeTra end to end in one stage (paper §3.3 "Learning", §4 "Implementation details"; SPEC §3, §8).
 
-    python -m minidetra train --config {tiny,paper} --out RUN_DIR [--data DIR] [--steps N] [--resume]
+    python -m minidetra train --config {tiny,paper,av2} --out RUN_DIR [--data DIR] [--steps N] [--resume]
                               [--batch-size B] [--seed S] [--device cpu] [--precision fp32] [--workers 0]
     torchrun --nproc_per_node W -m minidetra train ...        # W processes, data parallel (minidetra.distributed)
 
@@ -14,6 +14,8 @@ backward -> gradient clipping -> AdamW step -> cosine learning-rate decay. What 
   k; ... resume with --resume") -- see `minidetra.checkpoint`.
 * ``.lock`` while a training runs (its process id): a second `train` into the same folder is refused.
 * ``config.json`` -- the full config of the run.
+* ``data.json`` -- its data folder and train scenes (count and a checksum over theirs): ``--resume`` on other
+  scenes is refused (the same scenes in a moved folder are fine).
 
 Reproducibility: the seed fixes the initial weights (torch's generator is seeded before the model is built),
 dropout (the same generator; its state is checkpointed) and the order of the scenes (`batch_indices` is a pure
@@ -44,6 +46,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -58,7 +61,7 @@ from torch import nn
 
 from minidetra.atomic import WriteError, failure_reason, write_text_atomic
 from minidetra.checkpoint import read_checkpoint, restore_training_state, save_checkpoint
-from minidetra.config import Config, TrainConfig, get_config, to_dict
+from minidetra.config import PRESETS, Config, TrainConfig, get_config, to_dict
 from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.devices import add_device_options, as_fp32, autocast_forward, check_precision, resolve_device, \
@@ -223,7 +226,7 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
             out.mkdir(parents=True, exist_ok=True)
         with _run_lock(out) if ranks.main else contextlib.nullcontext(), _stop_requests(ranks.world == 1) as stop:
             scenes = _training_scenes(cfg, data_dir, num_scenes)   # first: a bad --data leaves nothing behind
-            run = _open_run(cfg, out, resume, ranks)
+            run = _open_run(cfg, out, resume, ranks, scenes)
             return _train_loop(cfg, out, run, scenes, stop_after, progress and ranks.main, stop, workers)
 
 
@@ -308,11 +311,13 @@ class _Run:
     ranks: Ranks
 
 
-def _open_run(cfg: Config, out: Path, resume: bool, ranks: Ranks) -> _Run:
-    """Check the run folder against the request, build the model (seeded: the same seed gives the same initial
-    weights) on the device and restore it on resume; trim the log to the resumed step (a crash may have logged
-    steps after the checkpoint). Only rank 0 reads and writes the folder; it hands the checkpoint to the others."""
+def _open_run(cfg: Config, out: Path, resume: bool, ranks: Ranks, scenes: SceneCache) -> _Run:
+    """Check the run folder against the request (its config, then its training scenes), build the model (seeded:
+    the same seed gives the same initial weights) on the device and restore it on resume; trim the log to the
+    resumed step (a crash may have logged steps after the checkpoint). Only rank 0 reads and writes the folder;
+    it hands the checkpoint to the others."""
     stored = ranks.from_main(lambda: _stored_run(cfg, out, resume))
+    stored_data = ranks.from_main(lambda: _stored_data(out, scenes, resume))
     torch.manual_seed(cfg.train.seed)
     model, forward = data_parallel(DeTra(cfg.model).to(ranks.device), ranks)
     optimizer = build_optimizer(model, cfg.train)
@@ -323,6 +328,8 @@ def _open_run(cfg: Config, out: Path, resume: bool, ranks: Ranks) -> _Run:
     if ranks.main:
         if not resume:
             write_text_atomic(out / CONFIG_NAME, json.dumps(to_dict(cfg), indent=2))
+        if stored_data is None:
+            write_text_atomic(out / DATA_NAME, json.dumps(_data_record(scenes), indent=2) + "\n")
         log_path = out / LOG_NAME
         old = _read_log(log_path) if resume and log_path.exists() else []
         write_text_atomic(log_path, "".join(json.dumps(r) + "\n" for r in old if r["step"] <= start))
@@ -344,6 +351,33 @@ def _stored_run(cfg: Config, out: Path, resume: bool) -> dict | None:
         raise TrainingError(f"{last}: the run was trained with another config; resume it with the same "
                             f"--config/--steps/--batch-size/--seed/--precision")
     return data
+
+
+DATA_NAME = "data.json"
+
+
+def _data_record(scenes: SceneCache) -> dict:
+    """What a run was trained on: the data folder, and its train scenes by checksum (the folder may move)."""
+    files = scenes.dataset.files[:len(scenes)]
+    digest = hashlib.sha256("".join(f["sha256"] for f in files).encode()).hexdigest()
+    return {"folder": str(scenes.dataset.root), "train_scenes": len(files), "train_sha256": digest}
+
+
+def _stored_data(out: Path, scenes: SceneCache, resume: bool) -> dict | None:
+    """On resume, the run's data.json, checked to name these very training scenes (a resumed run on other
+    scenes would go on silently with another dataset); None for a new run or a run from before data.json."""
+    path = out / DATA_NAME
+    if not resume or not path.is_file():
+        return None
+    try:
+        stored = json.loads(path.read_text())
+        same = {k: stored[k] for k in ("train_scenes", "train_sha256")}
+    except (ValueError, KeyError, TypeError):
+        raise TrainingError(f"{path}: not a record of the run's data; restore it or start a new run") from None
+    if same != {k: v for k, v in _data_record(scenes).items() if k != "folder"}:
+        raise TrainingError(f"{path}: the run was trained on other scenes ({stored.get('folder')}, "
+                            f"{stored['train_scenes']} train scenes); resume it with --data {stored.get('folder')}")
+    return stored
 
 
 def _read_log(path: Path) -> list[dict]:
@@ -556,7 +590,7 @@ def add_train_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train DeTra on a data folder",
                        description="Train the model end to end: AdamW, cosine decay, gradient clipping; logs every "
                                    "loss term to RUN_DIR/log.jsonl, checkpoints to RUN_DIR/*.pt.")
-    p.add_argument("--config", required=True, choices=["tiny", "paper"], help="model/training preset")
+    p.add_argument("--config", required=True, choices=sorted(PRESETS), help="model/training preset")
     p.add_argument("--out", required=True, type=Path, help="run folder RUN_DIR")
     p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder (default data_tiny)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default: the preset's)")

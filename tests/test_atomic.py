@@ -71,3 +71,26 @@ def test_report_on_a_full_disk_keeps_the_readme(tmp_path: Path, monkeypatch: pyt
     assert report.main([str(readme)]) == 1
     assert capsys.readouterr().err == f"error: {readme}: cannot write it ({NO_SPACE}); the previous file is kept\n"
     assert readme.read_text() == "# results\n" and leftovers(tmp_path) == []
+
+
+def test_the_bytes_reach_the_disk_before_the_rename_and_the_rename_after(tmp_path: Path, monkeypatch) -> None:
+    """Without fsync a power cut after the rename could leave the new name on an empty or torn file."""
+    import os
+    import stat
+
+    import minidetra.atomic as atomic
+
+    events, real_fsync, real_replace = [], os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", "folder" if stat.S_ISDIR(os.fstat(fd).st_mode) else "file"))
+        real_fsync(fd)
+
+    def replace(a, b):
+        events.append(("replace", Path(b).name))
+        real_replace(a, b)
+
+    monkeypatch.setattr(atomic.os, "fsync", fsync)
+    monkeypatch.setattr(atomic.os, "replace", replace)
+    atomic.write_text_atomic(tmp_path / "a.json", "{}\n")
+    assert events == [("fsync", "file"), ("replace", "a.json"), ("fsync", "folder")]

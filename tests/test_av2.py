@@ -252,8 +252,14 @@ def test_check_data_render_and_evaluate_accept_it(converted, tmp_path, capsys):
     assert (tmp_path / "s.png").stat().st_size > 10_000
     assert main(["evaluate", "--checkpoint", str(ROOT / "checkpoints" / "tiny" / "model.pt"), "--data", str(out),
                  "--bootstrap", "0", "--json", str(tmp_path / "eval.json")]) == 0
-    final = json.loads((tmp_path / "eval.json").read_text())["final"]
+    results = json.loads((tmp_path / "eval.json").read_text())
+    final = results["final"]
     assert 0.0 <= final["ap@0.5"] <= final["ap@0.3"] < 0.2                    # the toy-trained model, far off
+    # the toy checkpoint sees +-25.6 m, AV2's targets reach +-40 m: said once on stderr and kept in the JSON
+    warning = (f"{ROOT / 'checkpoints' / 'tiny' / 'model.pt'} sees +-25.6 m around the ego but the targets of "
+               f"{out} lie within +-40 m: its metrics here are not comparable to those on its own kind of data")
+    assert [line for line in capsys.readouterr().err.splitlines() if "warning" in line] == [f"warning: {warning}"]
+    assert results["warnings"] == [warning]
     assert final["mr@6"] is None                                             # recall never reaches 80 %
 
 
@@ -352,3 +358,36 @@ def test_out_folder_is_replaced_only_when_asked_and_ours(tmp_path):
     with pytest.raises(DataError, match="not written by convert-av2"):
         convert_logs([log], out, overwrite=True)
     assert (out / "notes.txt").read_text() == "mine" and check_data(out)
+
+
+def test_an_roi_mismatch_is_named_only_when_there_is_one():
+    """A `paper` checkpoint (+-40 m) on toy data (+-25.6 m) was evaluated without a word; tiny on toy is silent."""
+    from minidetra.config import WorldConfig, get_config
+    from minidetra.evaluate import roi_mismatch
+
+    assert roi_mismatch(get_config("tiny"), WorldConfig(), "c.pt", "data_tiny") is None
+    assert roi_mismatch(get_config("paper"), WorldConfig(), "c.pt", "data_tiny") == (
+        "c.pt sees +-40 m around the ego but the targets of data_tiny lie within +-25.6 m: its metrics here are "
+        "not comparable to those on its own kind of data")
+
+
+def test_the_manifest_names_the_converter_not_the_simulator(converted, tmp_path):
+    """Converted scenes were filed as made by minidetra's simulator; the generator is now the converter, and a
+    manifest naming an unknown generator is refused with one line."""
+    from minidetra.data.io import SIMULATOR, read_manifest
+
+    out, _ = converted
+    generator = read_manifest(out)["generator"]
+    assert generator["converter"] == "minidetra.data.av2_convert" and "simulator" not in generator
+    forged = tmp_path / "forged"
+    shutil.copytree(out, forged)
+    manifest = json.loads((forged / "manifest.json").read_text())
+    manifest["generator"] = {"converter": "somebody.else", "world": manifest["generator"]["world"]}
+    (forged / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match=r"manifest\.json: unknown generator \{'converter': 'somebody.else'\}"):
+        read_manifest(forged)
+    manifest["generator"] = {"simulator": SIMULATOR, "converter": "minidetra.data.av2_convert",
+                             "world": manifest["generator"]["world"]}
+    (forged / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="unknown generator"):
+        read_manifest(forged)

@@ -245,6 +245,32 @@ def test_an_interruption_goes_through_the_cli_as_exit_130(tmp_path, capsys, monk
     assert capsys.readouterr().err == message + "\n"
 
 
+def test_a_second_ctrl_c_stops_at_once_with_one_line_and_keeps_the_last_checkpoint(tmp_path, capsys, monkeypatch):
+    """Two Ctrl-C inside step 3 of 6 (checkpoints every 2 steps): the second stops at once -- one line and exit
+    130 through `cli.main`, no traceback -- and last.pt still holds step 2, whole; the lock is gone."""
+    import os
+    import signal
+
+    import minidetra.train as train_module
+
+    calls, real_loss = {"n": 0}, train_module.total_loss
+
+    def loss_with_two_ctrl_c(outputs, batch, c):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_loss(outputs, batch, c)
+
+    monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=6, ckpt_every=2))
+    monkeypatch.setattr(train_module, "total_loss", loss_with_two_ctrl_c)
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path), "--data", str(DATA)]) == 130
+    assert capsys.readouterr().err.splitlines()[-1] == ("stopped at once (Ctrl-C) during train; files are written "
+                                                        "atomically, so each one is either as it was or complete")
+    assert read_checkpoint(tmp_path / LAST_NAME)["step"] == 2
+    assert not (tmp_path / ".lock").exists()
+
+
 def test_a_seed_that_would_overflow_is_refused(tmp_path, capsys, monkeypatch):
     """`batch_indices` seeds torch with seed * 1_000_003 + epoch; --seed 18446744073709 overflowed it at step 1."""
     monkeypatch.setattr(train_mod, "get_config", lambda name: small_config(steps=2))
@@ -282,7 +308,7 @@ def test_a_checkpoint_that_cannot_be_written_stops_training_and_keeps_last_pt(tm
         f"error: {run / 'ckpt_000002.pt'}: cannot write it (PytorchStreamWriter failed writing file data/3: file write "
         f"failed); no partial file is left; training stopped after step 2 ({run / LAST_NAME} holds step 1)"]
     assert read_checkpoint(run / LAST_NAME)["step"] == 1
-    assert sorted(p.name for p in run.iterdir()) == ["ckpt_000001.pt", "config.json", LAST_NAME, LOG_NAME]
+    assert sorted(p.name for p in run.iterdir()) == ["ckpt_000001.pt", "config.json", "data.json", LAST_NAME, LOG_NAME]
 
 
 def _data_copy(dst, scenes):
@@ -389,3 +415,34 @@ def test_train_command_takes_precision_into_the_config_and_keeps_it_on_resume(tm
     assert main(args + ["--resume", "--precision", "fp32"]) == 1          # another precision: another run
     assert "another config" in capsys.readouterr().err
     assert tiny().train.precision == "fp32"                                # the presets' default
+
+
+def test_train_offers_every_config_preset():
+    """`--config` took only tiny and paper, so the av2 preset could not be trained from the command line."""
+    from minidetra.cli import build_parser
+    from minidetra.config import PRESETS
+
+    for name in PRESETS:
+        assert build_parser().parse_args(["train", "--config", name, "--out", "run"]).config == name
+
+
+def test_resume_on_other_training_scenes_is_refused_and_a_moved_folder_is_not(tmp_path):
+    """--resume with another --data went on silently with other scenes. The run folder's data.json names the
+    train scenes by checksum: other scenes are refused (one line, nothing written), the same scenes in a moved
+    folder resume."""
+    import shutil
+
+    from minidetra.train import DATA_NAME
+
+    cfg = small_config(steps=3)
+    train(cfg, tmp_path / "run", DATA, num_scenes=3, stop_after=1, progress=False)
+    record = json.loads((tmp_path / "run" / DATA_NAME).read_text())
+    assert record["train_scenes"] == 3 and record["folder"] == str(DATA)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir()}
+    with pytest.raises(TrainingError, match=r"data\.json: the run was trained on other scenes \(.*data_tiny, 3 "
+                                            r"train scenes\); resume it with --data .*data_tiny$"):
+        train(cfg, tmp_path / "run", DATA, num_scenes=2, resume=True, progress=False)
+    assert {p.name: p.read_bytes() for p in (tmp_path / "run").iterdir()} == before
+    moved = tmp_path / "moved"
+    shutil.copytree(DATA, moved, ignore=shutil.ignore_patterns("av2", "val"))
+    assert train(cfg, tmp_path / "run", moved, num_scenes=3, resume=True, progress=False)[-1]["step"] == 3

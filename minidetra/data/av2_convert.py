@@ -14,8 +14,9 @@ sweep of a log becomes a scene (`minidetra.data.av2.convert_scene`); the split i
                              id of every lane; every skipped sweep with its reason; the conversion settings
     DIR/<split>/scene_XXXXX.npz
 
-Why two files: the manifest's format has no room for provenance and names minidetra's simulator as the generator
-(check-data requires it); av2_sources.json says that the scenes were converted, not simulated.
+Why two files: the manifest is what every command reads (its generator names this converter, not the simulator,
+and its world settings are the ones the conversion used); the provenance of every scene, which the manifest's format
+has no room for, goes to av2_sources.json.
 
 Order and bytes: logs in the order given, sweeps in time order; same input -> same bytes (scene files, manifest
 and sources; nothing records the time or the folder of the run). Scenes are planned first (which sweeps make a
@@ -42,12 +43,13 @@ from minidetra.config import WorldConfig
 from minidetra.data.av2 import (AV2_WORLD, OTHER_CATEGORIES, VEHICLE_CATEGORIES, WORLD_FIELDS_THAT_APPLY,
                                 convert_scene, open_log, plan_log)
 from minidetra.data.av2_map import DEFAULT_SPEED_LIMIT
-from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, new_manifest, save_scene, scene_file_name,
-                               scene_seed, write_manifest)
+from minidetra.data.io import (CONVERTERS, DataError, MANIFEST_NAME, SPLITS, new_manifest, save_scene,
+                               scene_file_name, scene_seed, write_manifest)
 from minidetra.errors import Interrupted, UsageError
 
 SOURCES_NAME = "av2_sources.json"
 BASE_SEED = 0
+CONVERTER = CONVERTERS[0]                                 # what manifest.json names as the data's generator
 LICENCE = ("Argoverse 2 data: CC BY-NC-SA 4.0 (attribution, non-commercial, share-alike). Attribution: "
            "Argoverse 2 (Wilson et al., NeurIPS Datasets and Benchmarks 2021).")
 
@@ -111,9 +113,9 @@ def _sources(records: list[dict], skipped: list[dict], logs: list[dict], every: 
         splits.setdefault(r["split"], []).append({k: v for k, v in r.items() if k not in ("split", "seed", "sha256")})
     return {
         "converter": "minidetra.data.av2 (python -m minidetra convert-av2)",
-        "note": "These scenes were converted from Argoverse 2 Sensor logs, not simulated: manifest.json names "
-                "minidetra's simulator and carries a WorldConfig only because its format requires them. Of the "
-                f"world settings only {', '.join(WORLD_FIELDS_THAT_APPLY)} describe these data.",
+        "note": "These scenes were converted from Argoverse 2 Sensor logs, not simulated (manifest.json names the "
+                "converter). Its world settings carry the whole WorldConfig because the format requires one; "
+                f"only {', '.join(WORLD_FIELDS_THAT_APPLY)} describe these data.",
         "licence": LICENCE,
         "settings": {"every": every, "num_sweeps": world.num_sweeps, "roi_half": world.roi_half,
                      "map_half": world.map_half, "keep_half": world.keep_half,
@@ -159,7 +161,7 @@ def convert_logs(log_dirs: Sequence[str | Path], out: str | Path, every: int = 1
         tmp.mkdir(exist_ok=True)
         records = [{**r, "split": j[3]} for r, j in zip(_run_jobs([(*j, tmp, world) for j in jobs], workers,
                                                                    progress), jobs)]
-        manifest = new_manifest(world)
+        manifest = new_manifest(world, converter=CONVERTER)
         for name in sorted({j[3] for j in jobs}, key=SPLITS.index):
             files = [{"name": r["name"], "seed": r["seed"], "sha256": r["sha256"]} for r in records
                      if r["split"] == name]

@@ -53,6 +53,7 @@ from minidetra.errors import MinidetraError
 MANIFEST_NAME = "manifest.json"
 SPLITS = ("train", "val", "test")
 SIMULATOR = "minidetra.sim.generate_scene"
+CONVERTERS = ("minidetra.data.av2_convert",)        # real data: Argoverse 2 Sensor logs (convert-av2)
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)      # fixed member timestamp -> reproducible bytes
 
 
@@ -285,10 +286,11 @@ def _npy_header(member: IO[bytes]) -> tuple[tuple[int, ...], np.dtype]:
 # ------------------------------------------------------------------------------------------------------------
 # The manifest
 # ------------------------------------------------------------------------------------------------------------
-def new_manifest(world: WorldConfig) -> dict:
-    """An empty manifest for data generated with `world`."""
-    return {"format_version": FORMAT_VERSION,
-            "generator": {"simulator": SIMULATOR, "world": dataclasses.asdict(world)},
+def new_manifest(world: WorldConfig, converter: str | None = None) -> dict:
+    """An empty manifest for data simulated with `world` -- or, with `converter` (one of CONVERTERS), converted
+    from real logs, `world` then giving the settings the conversion used (RoI, sweeps, future steps)."""
+    made_by = {"simulator": SIMULATOR} if converter is None else {"converter": converter}
+    return {"format_version": FORMAT_VERSION, "generator": {**made_by, "world": dataclasses.asdict(world)},
             "splits": {}}
 
 
@@ -341,7 +343,9 @@ def _validate_manifest(manifest: Any, path: Path) -> None:
     need(version == FORMAT_VERSION, f"format version {version}; this code reads version {FORMAT_VERSION}")
     gen = manifest["generator"]
     need(isinstance(gen, dict) and isinstance(gen.get("world"), dict), "generator settings missing")
-    need(gen.get("simulator") == SIMULATOR, f"unknown simulator {gen.get('simulator')!r}")
+    made_by = {k: v for k, v in gen.items() if k != "world"}
+    need(made_by == {"simulator": SIMULATOR} or (set(made_by) == {"converter"} and made_by["converter"] in CONVERTERS),
+         f"unknown generator {made_by} (expected simulator {SIMULATOR!r} or a converter of {list(CONVERTERS)})")
     try:
         from_dict(WorldConfig, gen["world"])
     except (TypeError, ValueError) as err:
