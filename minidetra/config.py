@@ -18,6 +18,7 @@ d width, M map tokens, K neighbours, H LiDAR sweeps, C channels, L x W BEV grid.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,7 +92,7 @@ class MapEncoderConfig:
     node_spacing: float = 3.0         # lane graph nodes every 3 m along centrelines
     width: int = 128                  # d of map tokens
     num_layers: int = 4               # graph message-passing layers
-    map_half: float = 60.0            # lane nodes farther than this from the ego are dropped
+    node_radius: float = 60.0         # lane nodes farther than this from the ego (a disc) are dropped
 
 
 @dataclass(frozen=True)
@@ -102,8 +103,8 @@ class ModelConfig:
     d: int = 128                      # query width
     num_queries: int = 400            # N (AV2)
     num_modes: int = 6                # F
-    future_steps: int = 10            # T_future; T = 1 + future_steps
-    future_dt: float = 0.5            # seconds between future waypoints
+    future_steps: int = WorldConfig.future_steps   # T_future; T = 1 + future_steps (the data's, checked on load)
+    future_dt: float = WorldConfig.future_dt       # seconds between future waypoints (the data's)
     num_blocks: int = 3               # B refinement blocks
     heads: int = 8                    # attention heads in the refinement transformer
     ffn_mult: int = 4                 # FFN hidden = ffn_mult * d
@@ -118,15 +119,32 @@ class ModelConfig:
     attention_order: str = "LMTFO"
     # ablation switches (paper Table 4 and supplementary tables)
     refine: bool = True               # False: every block is fed P^(0) (no pose refinement)
-    lidar_attention: str = "deformable"   # "deformable" | "global" | "none"
-    map_attention: str = "knn"            # "knn" | "global" | "none"
-    pose_init: str = "header"             # "header" | "grid"
+    lidar_attention: str = "deformable"   # one of LIDAR_ATTENTIONS
+    map_attention: str = "knn"            # one of MAP_ATTENTIONS
+    pose_init: str = "header"             # one of POSE_INITS
     query_modes: int | None = None        # F of the *query volume* (None: = num_modes); 1 for the F = 1 ablation
     query_time: int | None = None         # T of the *query volume* (None: = 1 + future_steps); 1 for T = 1
+
+    def __post_init__(self) -> None:
+        _check_choice("lidar_attention", self.lidar_attention, LIDAR_ATTENTIONS)
+        _check_choice("map_attention", self.map_attention, MAP_ATTENTIONS)
+        _check_choice("pose_init", self.pose_init, POSE_INITS)
 
     @property
     def T(self) -> int:
         return 1 + self.future_steps
+
+
+# The string options of a config, checked here once (when a config is made, `dataclasses.replace` included):
+LIDAR_ATTENTIONS = ("deformable", "global", "none")    # LiDAR cross-attention (model/lidar_attention.py)
+MAP_ATTENTIONS = ("knn", "global", "none")              # map cross-attention (model/map_attention.py)
+POSE_INITS = ("header", "grid")                         # where the initial poses come from (model/detra.py)
+PRECISIONS = ("fp32", "bf16")                           # TrainConfig.precision (minidetra/devices.py)
+
+
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}; got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -163,12 +181,49 @@ class TrainConfig:
     # and a run must resume on any machine (a CUDA run on a laptop's CPU), and where a run computes is not what it is.
     precision: str = "fp32"
 
+    def __post_init__(self) -> None:
+        _check_choice("precision", self.precision, PRECISIONS)
+
 
 @dataclass(frozen=True)
 class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+
+
+@dataclass(frozen=True)
+class MetricsConfig:
+    """Settings of the metrics (`minidetra.metrics`). `from_config` makes them follow a model's RoI and waypoints."""
+    roi_half: float = WorldConfig.roi_half        # occupancy grid covers [-roi_half, roi_half]^2 (m)
+    occ_cell: float = 0.4             # occupancy cell size (m); the paper uses its 0.1 m LiDAR grid
+    occ_thresholds: int = 100         # OccAP thresholds evenly spaced in [0, 1]
+    ap_ious: tuple[float, ...] = (0.3, 0.5, 0.7)    # detection AP thresholds
+    forecast_iou: float = 0.5         # true positives of the forecasting metrics
+    target_recall: float = 0.8        # recall that fixes the forecasting operating point
+    miss_threshold: float = 2.0       # metres; a miss is FDE > miss_threshold
+    traj_ious: tuple[float, ...] = (0.5, 0.7)       # TrajAP detection IoU thresholds
+    traj_horizons: tuple[float, ...] = (3.0, 5.0)   # TrajAP horizons (s)
+    future_dt: float = WorldConfig.future_dt      # seconds between future waypoints
+    sweep_dt: float = WorldConfig.sweep_dt        # seconds between history sweeps (current speed in TrajAP)
+
+    @classmethod
+    def from_config(cls, cfg: "Config | ModelConfig | MetricsConfig | None") -> "MetricsConfig":
+        """The settings for a model: its BEV RoI and waypoint spacing (None: the defaults; a MetricsConfig: itself)."""
+        if cfg is None or isinstance(cfg, MetricsConfig):
+            return cfg or cls()
+        model = cfg.model if isinstance(cfg, Config) else cfg
+        if not isinstance(model, ModelConfig):
+            raise TypeError(f"MetricsConfig.from_config takes a Config, ModelConfig or MetricsConfig, not {type(cfg)}")
+        return cls(roi_half=model.lidar.roi_half, future_dt=model.future_dt)
+
+
+def waypoint_mismatch(model: ModelConfig, world: WorldConfig) -> str | None:
+    """Why a model cannot be trained or scored on data made with `world` (other future waypoints), or None."""
+    if (model.future_steps, model.future_dt) == (world.future_steps, world.future_dt):
+        return None
+    return (f"the data's futures have {world.future_steps} waypoints every {world.future_dt:g} s, the model's "
+            f"{model.future_steps} every {model.future_dt:g} s")
 
 
 def paper() -> Config:
@@ -188,9 +243,9 @@ def tiny() -> Config:
     * Training scenes are rotated about the ego at random (`TrainConfig.augment_rotate`); the paper uses no
       augmentation that it describes.
     """
-    lidar = LidarEncoderConfig(roi_half=25.6, voxel_size=0.4, channels=48, pointnet_hidden=32,
+    lidar = LidarEncoderConfig(roi_half=WorldConfig.roi_half, voxel_size=0.4, channels=48, pointnet_hidden=32,
                                dynamic_kernels=2, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
-    mapc = MapEncoderConfig(width=64, num_layers=3, map_half=40.0)
+    mapc = MapEncoderConfig(width=64, num_layers=3, node_radius=40.0)
     model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=32, num_modes=6,
                         future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=48,
                         header_tower_layers=2, pre_nms_topk=256)
@@ -216,7 +271,7 @@ def av2() -> Config:
     """
     base = tiny()
     lidar = dataclasses.replace(base.model.lidar, roi_half=40.0, voxel_size=0.5)
-    mapc = dataclasses.replace(base.model.map, map_half=60.0)
+    mapc = dataclasses.replace(base.model.map, node_radius=60.0)
     model = dataclasses.replace(base.model, name="av2", lidar=lidar, map=mapc, num_queries=100)
     return dataclasses.replace(base, model=model)
 
@@ -237,22 +292,24 @@ def to_dict(cfg: Any) -> dict:
 
 
 def from_dict(cls: type, data: dict) -> Any:
-    """Inverse of `to_dict` for the dataclasses in this file; unknown keys are an error (not ignored)."""
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(data) - set(names)
+    """Inverse of `to_dict` for the dataclasses in this file; unknown keys are an error (not ignored). A field
+    whose type is a config dataclass is read as one (from the type hints: no table to keep by hand), and a
+    field's old name (`RENAMED`) is read as its new one, so checkpoints and records written before a rename load."""
+    renamed = RENAMED.get(cls.__name__, {})
+    data = {renamed.get(key, key): value for key, value in data.items()}
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown config keys {sorted(unknown)}")
     kwargs = {}
     for key, value in data.items():
-        sub = _NESTED.get((cls.__name__, key))
-        kwargs[key] = from_dict(sub, value) if sub is not None else value
+        sub = hints[key]
+        kwargs[key] = from_dict(sub, value) if dataclasses.is_dataclass(sub) else value
     return cls(**kwargs)
 
 
-_NESTED = {
-    ("Config", "model"): ModelConfig,
-    ("Config", "loss"): LossConfig,
-    ("Config", "train"): TrainConfig,
-    ("ModelConfig", "lidar"): LidarEncoderConfig,
-    ("ModelConfig", "map"): MapEncoderConfig,
+# Fields renamed since files were first written with them: {class name: {old name: new name}}.
+RENAMED = {
+    "MapEncoderConfig": {"map_half": "node_radius"},    # a disc's radius, not the world's square half-size
 }

@@ -40,10 +40,10 @@ from typing import Any, Iterator
 import torch
 from torch import nn
 
+from minidetra.config import PRECISIONS
 from minidetra.errors import UsageError
 
 DEVICES = ("auto", "cpu", "cuda", "mps")
-PRECISIONS = ("fp32", "bf16")
 
 
 def resolve_device(name: str) -> torch.device:

@@ -37,6 +37,7 @@ import torch
 
 from minidetra.atomic import write_text_atomic
 from minidetra.checkpoint import load_model
+from minidetra.config import waypoint_mismatch
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.data.io import MANIFEST_NAME, DataError
 from minidetra.devices import add_device_options, as_fp32, autocast_forward, check_precision, resolve_device, \
@@ -125,6 +126,9 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tin
     dataset = SceneDataset(data_dir, split)
     if len(dataset) == 0:
         raise DataError(Path(data_dir) / MANIFEST_NAME, f"split '{split}' holds no scenes; nothing to evaluate")
+    if waypoint_mismatch(cfg.model, dataset.world):
+        raise DataError(Path(data_dir) / MANIFEST_NAME, f"{waypoint_mismatch(cfg.model, dataset.world)} "
+                                                       f"({checkpoint})")
     dataset.transform = scene_transform(cfg, dataset.world, rotate_deg)
     mismatch = roi_mismatch(cfg, dataset.world, checkpoint, data_dir)
     if mismatch:

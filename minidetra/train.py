@@ -61,9 +61,10 @@ from torch import nn
 
 from minidetra.atomic import WriteError, failure_reason, write_text_atomic
 from minidetra.checkpoint import read_checkpoint, restore_training_state, save_checkpoint
-from minidetra.config import PRESETS, Config, TrainConfig, get_config, to_dict
+from minidetra.config import PRESETS, Config, TrainConfig, get_config, to_dict, waypoint_mismatch
 from minidetra.data.augment import SceneAugment
 from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.data.io import MANIFEST_NAME, DataError
 from minidetra.devices import add_device_options, as_fp32, autocast_forward, check_precision, resolve_device, \
     to_device
 from minidetra.distributed import Ranks, data_parallel, process_group, rank_from_environment
@@ -398,6 +399,9 @@ def _training_scenes(cfg: Config, data_dir: str | Path, num_scenes: int | None) 
     """The train split as a `SceneCache`, with the config's augmentation."""
     tc = cfg.train
     dataset = SceneDataset(data_dir, "train")
+    mismatch = waypoint_mismatch(cfg.model, dataset.world)
+    if mismatch:
+        raise DataError(Path(data_dir) / MANIFEST_NAME, mismatch)
     augment = None
     if tc.augment_rotate or tc.augment_reflect:
         augment = SceneAugment.for_world(dataset.world, rotate=tc.augment_rotate, reflect=tc.augment_reflect)

@@ -289,7 +289,7 @@ def test_av2_preset_runs_on_a_real_scene_and_a_whole_city_map(converted):
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
     log = open_log(LOG_7FAB)
     lanes, ids = lanes_in_frame(log.lanes, *log.pose(int(log.lidar_ns[-1])), 1e4)
-    graph = build_lane_graph(lanes, dataclasses.replace(cfg.model.map, map_half=1e4))
+    graph = build_lane_graph(lanes, dataclasses.replace(cfg.model.map, node_radius=1e4))
     assert len(ids) == 163 and len(graph["node_pose"]) > 1000
     with torch.no_grad():
         tokens = MapEncoder(cfg.model.map)(collate_lane_graphs([graph]))["tokens"]

@@ -209,7 +209,7 @@ def map_setup(train_scenes) -> dict:
     torch.manual_seed(0)
     scene = train_scenes[9]
     return {"scene": scene, "cfg": cfg, "encoder": MapEncoder(cfg).eval(),
-            "graph": build_lane_graph(scene, dataclasses.replace(cfg, map_half=1e3))}
+            "graph": build_lane_graph(scene, dataclasses.replace(cfg, node_radius=1e3))}
 
 
 def rel_pose_plain(ps, pr, scale):

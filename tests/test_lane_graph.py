@@ -13,7 +13,7 @@ from minidetra.map.examples import make_toy_lanes, rigid_transform_lanes
 from minidetra.map.lane_graph import (FEATURE_NAMES, LEFT, PREDECESSOR, RIGHT, SUCCESSOR, LaneGraphTransform,
                                       build_lane_graph, collate_lane_graphs)
 
-CFG = MapEncoderConfig(map_half=1000.0)       # keep every node unless a test crops on purpose
+CFG = MapEncoderConfig(node_radius=1000.0)       # keep every node unless a test crops on purpose
 COL = {n: i for i, n in enumerate(FEATURE_NAMES)}
 
 
@@ -144,7 +144,7 @@ def test_rigid_motion_keeps_features_and_moves_poses(scene, graph, angle, shift)
 
 
 def test_crop_keeps_exactly_the_nodes_near_the_ego(scene, graph):
-    small = build_lane_graph(scene, MapEncoderConfig(map_half=15.0))
+    small = build_lane_graph(scene, MapEncoderConfig(node_radius=15.0))
     keep = np.hypot(graph["node_pose"][:, 0], graph["node_pose"][:, 1]) <= 15.0
     assert 0 < keep.sum() < len(keep)
     np.testing.assert_array_equal(small["node_pose"], graph["node_pose"][keep])
@@ -155,7 +155,7 @@ def test_crop_keeps_exactly_the_nodes_near_the_ego(scene, graph):
 
 
 def test_collate_pads_and_keeps_indices_per_scene(scene, graph):
-    small = build_lane_graph(scene, MapEncoderConfig(map_half=15.0))
+    small = build_lane_graph(scene, MapEncoderConfig(node_radius=15.0))
     batch = collate_lane_graphs([small, graph])
     M, E = len(graph["node_pose"]), len(graph["edge_type"])
     assert batch["node_features"].shape == (2, M, len(FEATURE_NAMES)) and batch["edge_index"].shape == (2, E, 2)
@@ -169,7 +169,7 @@ def test_collate_pads_and_keeps_indices_per_scene(scene, graph):
 
 def test_empty_map_and_transform(scene):
     far = rigid_transform_lanes(scene, 0.0, (500.0, 0.0))
-    g = build_lane_graph(far, MapEncoderConfig(map_half=40.0))
+    g = build_lane_graph(far, MapEncoderConfig(node_radius=40.0))
     assert g["node_features"].shape == (0, len(FEATURE_NAMES)) and g["edge_index"].shape == (0, 2)
     batch = collate_lane_graphs([g])
     assert batch["node_valid"].shape == (1, 1) and not batch["node_valid"].any()
@@ -206,10 +206,10 @@ def test_schema_scene_through_transform_and_collate_scenes():
     from minidetra.data.handmade import handmade_scene
 
     scene = handmade_scene()
-    transform = LaneGraphTransform(MapEncoderConfig(map_half=40.0))
+    transform = LaneGraphTransform(MapEncoderConfig(node_radius=40.0))
     batch = collate_scenes([transform(scene), transform(rigid_transform_lanes(scene, 0.0, (5.0, 0.0)))])
     lg = batch["lane_graph"]
-    g = build_lane_graph(scene, MapEncoderConfig(map_half=40.0))
+    g = build_lane_graph(scene, MapEncoderConfig(node_radius=40.0))
     m = len(g["node_pose"])
     assert m > 10 and lg["node_valid"][0].sum() == m
     torch.testing.assert_close(lg["node_features"][0, :m], torch.from_numpy(g["node_features"]))

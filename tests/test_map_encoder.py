@@ -11,7 +11,7 @@ from minidetra.map.encoder import MapEncoder, relative_pose_encoding
 from minidetra.map.examples import make_toy_lanes, rigid_transform_lanes
 from minidetra.map.lane_graph import NUM_NODE_FEATURES, build_lane_graph, collate_lane_graphs
 
-CFG = MapEncoderConfig(width=32, num_layers=2, map_half=1000.0)
+CFG = MapEncoderConfig(width=32, num_layers=2, node_radius=1000.0)
 
 
 def make_encoder(cfg=CFG, seed=0):
@@ -39,7 +39,7 @@ def test_relative_pose_encoding_hand_computed():
 
 
 def test_output_shapes_and_padded_tokens_are_zero(graph):
-    batch = collate_lane_graphs([graph, build_lane_graph(make_toy_lanes(), MapEncoderConfig(map_half=10.0))])
+    batch = collate_lane_graphs([graph, build_lane_graph(make_toy_lanes(), MapEncoderConfig(node_radius=10.0))])
     out = make_encoder()(batch)
     M = len(graph["node_pose"])
     assert out["tokens"].shape == (2, M, 32) and out["pose"].shape == (2, M, 3) and out["valid"].shape == (2, M)
@@ -88,7 +88,7 @@ def test_padding_never_changes_real_tokens(graph):
 
 
 def test_batched_equals_per_scene(scene):
-    graphs = [build_lane_graph(rigid_transform_lanes(scene, a, t), MapEncoderConfig(map_half=r))
+    graphs = [build_lane_graph(rigid_transform_lanes(scene, a, t), MapEncoderConfig(node_radius=r))
               for a, t, r in [(0.0, (0, 0), 1000.0), (1.0, (3, 4), 20.0), (-0.4, (-5, 2), 12.0)]]
     enc = make_encoder()
     with torch.no_grad():
@@ -127,7 +127,7 @@ def naive_encoder(enc: MapEncoder, g: dict) -> torch.Tensor:
 
 
 def test_message_passing_equals_naive_per_edge_loop(scene):
-    g = build_lane_graph(scene, MapEncoderConfig(map_half=9.0))              # a tiny graph around the ego
+    g = build_lane_graph(scene, MapEncoderConfig(node_radius=9.0))              # a tiny graph around the ego
     assert 8 <= len(g["node_pose"]) <= 25 and set(g["edge_type"].tolist()) == {0, 1, 2, 3}
     enc = make_encoder(MapEncoderConfig(width=16, num_layers=2))
     with torch.no_grad():
@@ -145,7 +145,7 @@ def test_gradients_reach_every_parameter(graph):
 
 
 def test_empty_graph_and_presets_build(scene):
-    far = build_lane_graph(rigid_transform_lanes(scene, 0.0, (500.0, 0.0)), MapEncoderConfig(map_half=40.0))
+    far = build_lane_graph(rigid_transform_lanes(scene, 0.0, (500.0, 0.0)), MapEncoderConfig(node_radius=40.0))
     out = make_encoder()(collate_lane_graphs([far]))
     assert out["tokens"].shape == (1, 1, 32) and not out["valid"].any()
     for cfg in (tiny().model.map, paper().model.map):

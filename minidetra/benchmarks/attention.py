@@ -229,7 +229,7 @@ def bench_attention(preset: str = "tiny", sizes: dict | None = None, repeats: in
     knn, glob = MapCrossAttention(cfg, "knn").eval(), MapCrossAttention(cfg, "global").eval()
     S = len(map_time_steps(T))
     for M in sizes["M"]:
-        R = cfg.map.map_half
+        R = cfg.map.node_radius
         tokens = {"tokens": torch.randn(1, M, cfg.map.width, generator=gen),
                   "pose": torch.cat([(torch.rand(1, M, 2, generator=gen) * 2 - 1) * R,
                                      torch.rand(1, M, 1, generator=gen) * 6 - 3], dim=-1),

@@ -34,7 +34,7 @@ def _plain(ps: torch.Tensor, pr: torch.Tensor, scale: float) -> torch.Tensor:
 def _token_shift(encoding: Callable, encoder: MapEncoder, scene: dict, cfg: MapEncoderConfig,
                  angle: float, shift: tuple[float, float]) -> float:
     """Max |token change| of `encoder` using `encoding` when the scene's lanes move rigidly (no cropping)."""
-    whole = dataclasses.replace(cfg, map_half=1e3)
+    whole = dataclasses.replace(cfg, node_radius=1e3)
     graphs = [build_lane_graph(scene, whole), build_lane_graph(rigid_transform_lanes(scene, angle, shift), whole)]
     with mock.patch("minidetra.map.encoder.relative_pose_encoding", encoding), torch.no_grad():
         before, after = (encoder(collate_lane_graphs([g]))["tokens"] for g in graphs)

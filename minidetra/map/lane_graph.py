@@ -22,7 +22,7 @@ Differences from the paper
     width; boundary types come from `lane_boundary`.
   * Heading is not a node feature (it is not viewpoint-invariant); it enters the network through the relative
     pose encodings of `minidetra.map.encoder`.
-  * Nodes farther than `cfg.map_half` from the ego (a disc, so a rotation about the ego keeps the same nodes)
+  * Nodes farther than `cfg.node_radius` from the ego (a disc, so a rotation about the ego keeps the same nodes)
     are dropped together with their edges. LaneGCN's dilated (multi-hop) successor edges are not used.
 """
 from __future__ import annotations
@@ -140,7 +140,7 @@ def build_lane_graph(scene: dict, cfg: MapEncoderConfig) -> dict[str, np.ndarray
       node_lane     (M,)    int64    index of the lane the node belongs to
       edge_index    (E, 2)  int64    (sender, receiver) node indices
       edge_type     (E,)    int64    SUCCESSOR, PREDECESSOR, LEFT or RIGHT
-    Nodes farther than cfg.map_half from the ego (the origin) are dropped with their edges.
+    Nodes farther than cfg.node_radius from the ego (the origin) are dropped with their edges.
     """
     n_lanes = _check_lanes(scene)
     if n_lanes == 0:
@@ -193,8 +193,8 @@ def build_lane_graph(scene: dict, cfg: MapEncoderConfig) -> dict[str, np.ndarray
     edges = np.concatenate(per_type).astype(np.int64).reshape(-1, 2)           # (E, 2)
     etype = np.concatenate([np.full(len(e), t, np.int64) for t, e in enumerate(per_type)])
 
-    # 4) crop to a disc of radius map_half around the ego and re-index
-    keep = np.hypot(pose[:, 0], pose[:, 1]) <= cfg.map_half                   # (M,)
+    # 4) crop to a disc of radius node_radius around the ego and re-index
+    keep = np.hypot(pose[:, 0], pose[:, 1]) <= cfg.node_radius                   # (M,)
     new_id = np.cumsum(keep) - 1
     ekeep = keep[edges[:, 0]] & keep[edges[:, 1]]                              # (E,)
     return {
@@ -257,4 +257,4 @@ class LaneGraphTransform:
         return {**scene, "lane_graph": build_lane_graph(scene, self.cfg)}
 
     def __repr__(self) -> str:
-        return f"LaneGraphTransform(node_spacing={self.cfg.node_spacing}, map_half={self.cfg.map_half})"
+        return f"LaneGraphTransform(node_spacing={self.cfg.node_spacing}, node_radius={self.cfg.node_radius})"

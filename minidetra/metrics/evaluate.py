@@ -9,12 +9,12 @@ computed once (`minidetra.metrics.statistics`); the point estimate is the split 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
+from minidetra.config import MetricsConfig                  # noqa: F401 -- its home is minidetra.config
 from minidetra.metrics.bootstrap import bootstrap_record, percentile_intervals, resample_weights
 from minidetra.metrics.statistics import SplitStatistics, as_metric, metric_samples, split_statistics
 
@@ -22,31 +22,6 @@ from minidetra.metrics.statistics import SplitStatistics, as_metric, metric_samp
 RESULT_KEYS = ("block", "ap@0.3", "ap@0.5", "ap@0.7", "occ_ap", "traj_ap", "mr@1", "mr@6",
                "ade@1", "ade@6", "fde@1", "fde@6", "bfde@6")
 PERCENT_KEYS = ("ap@0.3", "ap@0.5", "ap@0.7", "occ_ap", "traj_ap", "mr@1", "mr@6")   # shown in % in tables
-
-
-@dataclass(frozen=True)
-class MetricsConfig:
-    roi_half: float = 25.6            # occupancy grid covers [-roi_half, roi_half]^2 (m): the toy world's RoI
-    occ_cell: float = 0.4             # occupancy cell size (m); the paper uses its 0.1 m LiDAR grid
-    occ_thresholds: int = 100         # OccAP thresholds evenly spaced in [0, 1]
-    ap_ious: tuple[float, ...] = (0.3, 0.5, 0.7)    # detection AP thresholds
-    forecast_iou: float = 0.5         # true positives of the forecasting metrics
-    target_recall: float = 0.8        # recall that fixes the forecasting operating point
-    miss_threshold: float = 2.0       # metres; a miss is FDE > miss_threshold
-    traj_ious: tuple[float, ...] = (0.5, 0.7)       # TrajAP detection IoU thresholds
-    traj_horizons: tuple[float, ...] = (3.0, 5.0)   # TrajAP horizons (s)
-    future_dt: float = 0.5            # seconds between future waypoints
-    sweep_dt: float = 0.1             # seconds between history sweeps (current speed in TrajAP)
-
-    @classmethod
-    def from_config(cls, cfg: Any) -> "MetricsConfig":
-        """Metric settings that follow a model `Config` (its BEV RoI and waypoint spacing), or defaults."""
-        if cfg is None:
-            return cls()
-        if isinstance(cfg, MetricsConfig):
-            return cfg
-        model = getattr(cfg, "model", cfg)
-        return cls(roi_half=model.lidar.roi_half, future_dt=model.future_dt)
 
 
 def point_metrics(stats: SplitStatistics) -> dict[str, float | None]:

@@ -37,9 +37,6 @@ from minidetra.model.pose_update import boxes_to_det
 from minidetra.model.queries import QueryVolume, initial_pose_volume
 from minidetra.model.refinement import RefinementBlock
 
-POSE_INITS = ("header", "grid")
-
-
 class DeTra(nn.Module):
     """The whole model; `forward(batch) -> dict` as in docs/design.md "Model".
 
@@ -56,8 +53,6 @@ class DeTra(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
-        if cfg.pose_init not in POSE_INITS:
-            raise ValueError(f"pose_init must be one of {POSE_INITS}, got {cfg.pose_init!r}")
         if cfg.num_blocks < 1:
             raise ValueError(f"num_blocks must be >= 1, got {cfg.num_blocks}")
         self.cfg = cfg

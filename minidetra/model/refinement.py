@@ -36,14 +36,10 @@ LAYER_LETTERS = {"L": "lidar", "M": "map", "T": "time", "F": "mode", "O": "objec
 
 def _make_layer(letter: str, cfg: ModelConfig) -> nn.Module | None:
     if letter == "L":
-        if cfg.lidar_attention not in ("deformable", "global", "none"):
-            raise ValueError(f"lidar_attention must be 'deformable', 'global' or 'none', got {cfg.lidar_attention!r}")
         if cfg.lidar_attention == "none":
             return None
         return (LidarDeformableAttention if cfg.lidar_attention == "deformable" else LidarGlobalAttention)(cfg)
     if letter == "M":
-        if cfg.map_attention not in ("knn", "global", "none"):
-            raise ValueError(f"map_attention must be 'knn', 'global' or 'none', got {cfg.map_attention!r}")
         return None if cfg.map_attention == "none" else MapCrossAttention(cfg, cfg.map_attention)
     F_q, T_q = query_volume_dims(cfg)
     if (letter == "T" and T_q == 1) or (letter == "F" and F_q == 1):
