@@ -469,6 +469,17 @@ def _reseed_dropout(cfg: Config, ranks: Ranks, step: int) -> None:
         torch.manual_seed(((cfg.train.seed * 1_000_003 + step) * 4_099 + ranks.rank) % 2 ** 63)
 
 
+def _append_record(log, record: dict, path: Path, stopped: Callable[[], str]) -> None:
+    """Append one JSON line to the unbuffered log; a full disk is a `TrainingError` naming the file and saying
+    what is kept (`stopped()`)."""
+    try:
+        data = (json.dumps(record) + "\n").encode()
+        while data:
+            data = data[log.write(data):]
+    except OSError as err:
+        raise TrainingError(f"{path}: cannot append to it ({failure_reason(err)}); {stopped()}") from None
+
+
 def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_after: int | None, progress: bool,
                 stop: dict, workers: int = 0) -> list[dict]:
     """Steps run.start .. end: log every `log_every`, checkpoint every `ckpt_every` and at the end; a stop request
@@ -521,15 +532,8 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
             bar.update()
             bar.set_postfix(loss=f"{running:.3f}")
             if done % tc.log_every == 0 or done == end or stop["signal"] is not None:
-                rec = _log_record(done, lr, grad_norm, time.perf_counter() - t0, terms)
-                records.append(rec)
-                try:
-                    data = (json.dumps(rec) + "\n").encode()
-                    while data:
-                        data = data[log.write(data):]
-                except OSError as err:                      # a full disk: name the file, say what is kept
-                    raise TrainingError(f"{out / LOG_NAME}: cannot append to it ({failure_reason(err)}); "
-                                        f"{stopped()}") from None
+                records.append(_log_record(done, lr, grad_norm, time.perf_counter() - t0, terms))
+                _append_record(log, records[-1], out / LOG_NAME, stopped)
             if done % tc.ckpt_every == 0:
                 save(out / f"ckpt_{done:06d}.pt")
                 save(last)
