@@ -147,6 +147,17 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
 # ------------------------------------------------------------------------------------------------------------
 # render
 # ------------------------------------------------------------------------------------------------------------
+def _scene_world(scene: Path) -> WorldConfig:
+    """The settings of the data folder a scene file lies in (DIR/<split>/scene.npz): its RoI is drawn. A scene
+    outside a data folder gets the toy world's."""
+    from minidetra.data.io import manifest_world
+
+    folder = scene.resolve().parent.parent
+    if not (folder / MANIFEST_NAME).is_file():
+        return WorldConfig()
+    return manifest_world(read_manifest(folder))
+
+
 def run_render(args: argparse.Namespace) -> int:
     import matplotlib
     matplotlib.use("Agg")                               # files only, no display needed
@@ -157,7 +168,7 @@ def run_render(args: argparse.Namespace) -> int:
 
     scene = load_scene(args.scene)
     fig, ax = plt.subplots(figsize=(7, 7))
-    plot_scene(scene, ax, history=args.history, legend=True,
+    plot_scene(scene, ax, roi_half=_scene_world(args.scene).roi_half, history=args.history, legend=True,
                title=f"{args.scene.name}: {len(scene['boxes'])} vehicles")
     fig.savefig(args.out, dpi=args.dpi, bbox_inches="tight")
     plt.close(fig)

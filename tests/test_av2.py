@@ -391,3 +391,16 @@ def test_the_manifest_names_the_converter_not_the_simulator(converted, tmp_path)
     (forged / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(DataError, match="unknown generator"):
         read_manifest(forged)
+
+
+def test_render_draws_the_roi_of_the_scenes_own_data(converted, tmp_path, monkeypatch):
+    """`render` drew every scene with the toy world's 25.6 m RoI square; an AV2 scene's is 40 m (its manifest)."""
+    import minidetra.viz as viz
+
+    drawn, real = [], viz.plot_scene
+    monkeypatch.setattr(viz, "plot_scene", lambda scene, ax, **kw: drawn.append(kw["roi_half"]) or real(scene, ax, **kw))
+    out, _ = converted
+    assert main(["render", str(out / "val" / "scene_00001.npz"), "--out", str(tmp_path / "a.png")]) == 0
+    toy = ROOT / "data_tiny" / "val" / "scene_00000.npz"
+    assert main(["render", str(toy), "--out", str(tmp_path / "t.png")]) == 0
+    assert drawn == [40.0, 25.6]
