@@ -122,3 +122,26 @@ def test_non_finite_predictions_raise():
     boxes[0, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="not finite"):
         HungarianMatcher()(boxes, torch.zeros(1, 2), torch.ones(1, 1, 5), torch.ones(1, 1, dtype=torch.bool))
+
+
+def test_the_cost_leaves_its_device_before_it_becomes_float64():
+    """On Apple's MPS there is no float64: `cost.double().cpu()` failed there. The cost must go to the CPU first.
+    Recorded with a TorchFunctionMode: the first `cpu` call comes before the first `double` call."""
+    from torch.overrides import TorchFunctionMode
+
+    calls = []
+
+    class Record(TorchFunctionMode):
+        def __torch_function__(self, func, types, args=(), kwargs=None):
+            name = getattr(func, "__name__", "")
+            if name in ("cpu", "double"):
+                calls.append(name)
+            return func(*args, **(kwargs or {}))
+
+    boxes = torch.tensor([[[0.0, 0.0, 4.0, 2.0, 0.0], [10.0, 0.0, 4.0, 2.0, 0.0]]])
+    logits = torch.zeros(1, 2)
+    matcher = HungarianMatcher.from_config(LossConfig())
+    with Record():
+        matches = matcher(boxes, logits, boxes.flip(1), torch.ones(1, 2, dtype=torch.bool))
+    assert calls[:2] == ["cpu", "double"], calls
+    assert matches[0][1].tolist() == [1, 0]                       # and the matching is right: prediction 0 -> gt 1

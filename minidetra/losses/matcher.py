@@ -98,7 +98,8 @@ class HungarianMatcher:
             if not torch.isfinite(cost).all():
                 raise ValueError("matching cost is not finite: the predictions contain NaN or inf")
             ### BEGIN SOLUTION hungarian_matching
-            rows, cols = linear_sum_assignment(cost.double().cpu().numpy())
+            # scipy's solver runs on the CPU, in float64: move first, then widen (MPS has no float64)
+            rows, cols = linear_sum_assignment(cost.cpu().double().numpy())
             rows = torch.as_tensor(rows, dtype=torch.long, device=pred_logits.device)
             cols = torch.as_tensor(cols, dtype=torch.long, device=pred_logits.device)
             matches.append((pred_ids[rows], gt_ids[cols]))
