@@ -1,6 +1,6 @@
 """Training DeTra end to end in one stage (paper §3.3 "Learning", §4 "Implementation details"; SPEC §3, §8).
 
-    python -m minidetra train --config {tiny,paper,av2} --out RUN_DIR [--data DIR] [--steps N] [--resume]
+    python -m minidetra train --config {tiny,paper,av2} --out RUN_DIR [--data DIR | --generate N] [--steps N] [--resume]
                               [--batch-size B] [--seed S] [--device cpu] [--precision fp32] [--workers 0]
     torchrun --nproc_per_node W -m minidetra train ...        # W processes, data parallel (minidetra.distributed)
 
@@ -63,7 +63,7 @@ from minidetra.atomic import WriteError, failure_reason, write_text_atomic
 from minidetra.checkpoint import read_checkpoint, restore_training_state, save_checkpoint
 from minidetra.config import PRESETS, Config, TrainConfig, get_config, to_dict, waypoint_mismatch
 from minidetra.data.augment import SceneAugment
-from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.data.dataset import GeneratedScenes, SceneDataset, collate_scenes
 from minidetra.data.io import MANIFEST_NAME, DataError
 from minidetra.devices import add_device_options, as_fp32, autocast_forward, check_precision, resolve_device, \
     to_device
@@ -127,10 +127,11 @@ class SceneCache:
     (`lane_graph`, e.g. `LaneGraphTransform`) and collates. Without augmentation the lane graphs are cached too.
     """
 
-    def __init__(self, dataset: SceneDataset, lane_graph: Callable[[dict], dict], limit: int | None = None,
-                 augment: SceneAugment | None = None, seed: int = 0) -> None:
+    def __init__(self, dataset: SceneDataset | GeneratedScenes, lane_graph: Callable[[dict], dict],
+                 limit: int | None = None, augment: SceneAugment | None = None, seed: int = 0) -> None:
         self.dataset, self.lane_graph, self.augment, self.seed = dataset, lane_graph, augment, seed
         self.size = len(dataset) if limit is None else min(limit, len(dataset))
+        self.keep = not isinstance(dataset, GeneratedScenes)   # generated scenes are simulated again when drawn
         self._scenes: dict[int, dict] = {}
 
     def __len__(self) -> int:
@@ -143,10 +144,13 @@ class SceneCache:
             self._load(index)
 
     def _load(self, index: int) -> dict:
-        if index not in self._scenes:
-            raw = self.dataset[index]
-            self._scenes[index] = raw if self.augment is not None else self.lane_graph(raw)
-        return self._scenes[index]
+        if index in self._scenes:
+            return self._scenes[index]
+        raw = self.dataset[index]
+        scene = raw if self.augment is not None else self.lane_graph(raw)
+        if self.keep:
+            self._scenes[index] = scene
+        return scene
 
     def scene(self, index: int, step: int, position: int) -> dict:
         cached = self._load(index)
@@ -188,7 +192,7 @@ def _log_record(step: int, lr: float, grad_norm: float, elapsed: float, terms: d
     return rec
 
 
-def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", resume: bool = False,
+def train(cfg: Config, out_dir: str | Path, data_dir: str | Path | GeneratedScenes = "data_tiny", resume: bool = False,
           stop_after: int | None = None, num_scenes: int | None = None, progress: bool = True,
           device: str | torch.device = "cpu", workers: int = 0) -> list[dict]:
     """Train (or resume) a run; returns the log records written by this call.
@@ -196,7 +200,8 @@ def train(cfg: Config, out_dir: str | Path, data_dir: str | Path = "data_tiny", 
     Args:
         cfg: the full config (model, loss, train); on resume it must equal the stored one.
         out_dir: the run folder RUN_DIR.
-        data_dir: a data folder with a ``train`` split (default ``data_tiny``).
+        data_dir: a data folder with a ``train`` split (default ``data_tiny``), or `GeneratedScenes` (scenes
+            simulated from their seeds as the steps draw them; ``--generate N``).
         resume: continue from ``RUN_DIR/last.pt``.
         stop_after: stop (with a checkpoint) after this many steps of this call -- an interruption, for tests
             and for splitting a long run; the schedule still runs to ``cfg.train.steps``.
@@ -359,8 +364,8 @@ DATA_NAME = "data.json"
 
 def _data_record(scenes: SceneCache) -> dict:
     """What a run was trained on: the data folder, and its train scenes by checksum (the folder may move)."""
-    files = scenes.dataset.files[:len(scenes)]
-    digest = hashlib.sha256("".join(f["sha256"] for f in files).encode()).hexdigest()
+    files = scenes.dataset.files[:len(scenes)]                # generated scenes: known by their seeds
+    digest = hashlib.sha256("".join(f["sha256"] or f"seed {f['seed']};" for f in files).encode()).hexdigest()
     return {"folder": str(scenes.dataset.root), "train_scenes": len(files), "train_sha256": digest}
 
 
@@ -395,20 +400,23 @@ def _read_log(path: Path) -> list[dict]:
     return records
 
 
-def _training_scenes(cfg: Config, data_dir: str | Path, num_scenes: int | None) -> SceneCache:
-    """The train split as a `SceneCache`, with the config's augmentation."""
+def _training_scenes(cfg: Config, data_dir: str | Path | GeneratedScenes, num_scenes: int | None) -> SceneCache:
+    """The train split (of a data folder, or `GeneratedScenes`) as a `SceneCache`, with the config's
+    augmentation. A folder's scenes are all loaded now; generated ones are simulated when a step draws them."""
     tc = cfg.train
-    dataset = SceneDataset(data_dir, "train")
+    generated = isinstance(data_dir, GeneratedScenes)
+    dataset = data_dir if generated else SceneDataset(data_dir, "train")
     mismatch = waypoint_mismatch(cfg.model, dataset.world)
     if mismatch:
-        raise DataError(Path(data_dir) / MANIFEST_NAME, mismatch)
+        raise DataError(Path(str(data_dir)) / MANIFEST_NAME, mismatch)
     augment = None
     if tc.augment_rotate or tc.augment_reflect:
         augment = SceneAugment.for_world(dataset.world, rotate=tc.augment_rotate, reflect=tc.augment_reflect)
     scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), num_scenes, augment, tc.seed)
     if len(scenes) == 0:
         raise TrainingError(f"{data_dir}: the train split holds no scenes")
-    scenes.load_all()
+    if not generated:
+        scenes.load_all()
     return scenes
 
 
@@ -583,7 +591,8 @@ def run_train(args: argparse.Namespace) -> int:
         cfg = dataclasses.replace(stored, train=dataclasses.replace(
             stored.train, **{k: getattr(cfg.train, k) for k, v in _train_overrides(args) if v is not None}))
     try:
-        records = train(cfg, args.out, args.data, resume=args.resume, device=args.device, workers=args.workers)
+        records = train(cfg, args.out, _training_data(args), resume=args.resume, device=args.device,
+                        workers=args.workers)
     except MinidetraError as err:
         if rank_from_environment() != 0:                    # every rank stops; rank 0 alone says why
             return err.exit_code if isinstance(err, Interrupted) else 1
@@ -594,13 +603,28 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _training_data(args: argparse.Namespace) -> Path | GeneratedScenes:
+    """--data, or with --generate the scenes simulated from their seeds."""
+    if args.generate is None:
+        return args.data if args.data is not None else Path("data_tiny")
+    if args.data is not None:
+        raise UsageError("--generate replaces --data: give one of them")
+    if args.generate < 1 or args.generate_seed < 0:
+        raise UsageError("--generate must be >= 1 and --generate-seed >= 0")
+    return GeneratedScenes(args.generate, args.generate_seed)
+
+
 def add_train_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train DeTra on a data folder",
                        description="Train the model end to end: AdamW, cosine decay, gradient clipping; logs every "
                                    "loss term to RUN_DIR/log.jsonl, checkpoints to RUN_DIR/*.pt.")
     p.add_argument("--config", required=True, choices=sorted(PRESETS), help="model/training preset")
     p.add_argument("--out", required=True, type=Path, help="run folder RUN_DIR")
-    p.add_argument("--data", type=Path, default=Path("data_tiny"), help="data folder (default data_tiny)")
+    p.add_argument("--data", type=Path, default=None, help="data folder (default data_tiny)")
+    p.add_argument("--generate", type=int, default=None, metavar="N",
+                   help="instead of --data: N training scenes simulated from their seeds as the steps draw them "
+                        "(the scenes `generate-data --split train --scenes N --seed S` would write)")
+    p.add_argument("--generate-seed", type=int, default=0, metavar="S", help="base seed of --generate (default 0)")
     p.add_argument("--steps", type=int, default=None, help="optimisation steps (default: the preset's)")
     p.add_argument("--batch-size", type=int, default=None, help="scenes per batch (default: the preset's)")
     p.add_argument("--seed", type=int, default=None, help="random seed (default: the preset's)")

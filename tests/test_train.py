@@ -3,6 +3,7 @@ import dataclasses as dc
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -446,3 +447,27 @@ def test_resume_on_other_training_scenes_is_refused_and_a_moved_folder_is_not(tm
     moved = tmp_path / "moved"
     shutil.copytree(DATA, moved, ignore=shutil.ignore_patterns("av2", "val"))
     assert train(cfg, tmp_path / "run", moved, num_scenes=3, resume=True, progress=False)[-1]["step"] == 3
+
+
+def test_scenes_generated_from_seeds_train_exactly_as_their_folder(tmp_path, capsys):
+    """`train --generate N` simulates the training scenes from their seeds as the steps draw them (here in a
+    DataLoader worker): the same losses, bit for bit, as training on the folder `generate-data` writes from those
+    seeds. The two sources are told apart on resume; --generate with --data is one line."""
+    from minidetra.data.dataset import GeneratedScenes
+    from minidetra.train import DATA_NAME
+
+    assert main(["generate-data", "--split", "train", "--scenes", "3", "--seed", "5", "--out", str(tmp_path / "d")]) == 0
+    from minidetra.data.io import load_scene
+    on_disk, made = load_scene(tmp_path / "d" / "train" / "scene_00001.npz"), GeneratedScenes(3, 5)[1]
+    assert set(made) == set(on_disk) | {"scene_name"} and all(np.array_equal(made[k], on_disk[k]) for k in on_disk)
+    cfg = small_config(steps=2)
+    folder = train(cfg, tmp_path / "a", tmp_path / "d", progress=False)
+    generated = train(cfg, tmp_path / "b", GeneratedScenes(3, 5), progress=False, workers=1)
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]   # noqa: E731
+    assert drop(folder) == drop(generated) and len(folder) == 2
+    a, b = (read_checkpoint(tmp_path / name / LAST_NAME)["model"] for name in ("a", "b"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert json.loads((tmp_path / "b" / DATA_NAME).read_text())["folder"] == "generated (base seed 5)"
+    capsys.readouterr()
+    assert main(["train", "--config", "tiny", "--out", str(tmp_path / "c"), "--generate", "3", "--data", "x"]) == 1
+    assert capsys.readouterr().err.strip() == "error: --generate replaces --data: give one of them"

@@ -17,8 +17,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from minidetra.data.io import (DataError, MANIFEST_NAME, file_sha256, load_scene, manifest_world,
-                               read_manifest, world_sizes)
+from minidetra.config import WorldConfig
+from minidetra.data.io import (DataError, MANIFEST_NAME, file_sha256, load_scene, manifest_world, read_manifest,
+                               scene_file_name, scene_seed, validate_scene, world_sizes)
 
 
 class SceneDataset(Dataset):
@@ -67,6 +68,37 @@ class SceneDataset(Dataset):
         scene["scene_name"] = f"{self.split}/{Path(item['name']).stem}"
         if self.transform is not None:
             scene = self.transform(scene)
+        return scene
+
+
+class GeneratedScenes(Dataset):
+    """Training scenes simulated from their seeds when asked for, instead of read from a data folder
+    (`train --generate N`): scene i is the scene `generate-data --split train --scenes N --seed S` writes as
+    train/scene_i -- the same arrays, validated the same way -- so a run on it equals a run on that folder, and a
+    large run needs no folder at all. Nothing is stored: with `--workers`, the DataLoader's worker processes
+    simulate each step's scenes (about 0.07 s of one core per scene, measured on this repository's 2-core machine)."""
+
+    split = "train"
+
+    def __init__(self, num_scenes: int, base_seed: int = 0, world: WorldConfig | None = None) -> None:
+        if num_scenes < 1 or base_seed < 0:
+            raise ValueError(f"num_scenes must be >= 1 and base_seed >= 0, got {num_scenes} and {base_seed}")
+        self.world = world or WorldConfig()
+        self.sizes = world_sizes(self.world)
+        self.root = f"generated (base seed {base_seed})"
+        self.files = [{"name": scene_file_name(i), "seed": scene_seed(base_seed, "train", i), "sha256": None}
+                      for i in range(num_scenes)]
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        from minidetra.sim import generate_scene
+
+        item = self.files[index]
+        scene: dict[str, Any] = generate_scene(item["seed"], self.world)
+        validate_scene(scene, item["name"], self.sizes)
+        scene["scene_name"] = f"{self.split}/{Path(item['name']).stem}"
         return scene
 
 
