@@ -6,7 +6,7 @@ Commands (each is one `_add_<command>` function in `COMMANDS` that registers a s
     python -m minidetra generate-data --split {train,val,test} --scenes N --seed S --out DIR [--workers 1]
     python -m minidetra check-data DIR
     python -m minidetra render SCENE.npz --out PNG
-    python -m minidetra train --config {tiny,paper,av2} --out RUN_DIR [--data DIR] [--resume]
+    python -m minidetra train --config {tiny,paper,av2} --out RUN_DIR [--data DIR | --generate N] [--resume]
     python -m minidetra evaluate --checkpoint CKPT [--data DIR] [--split val] [--json FILE]
     python -m minidetra bench [SUITE ...] [options]
     python -m minidetra ablate --out DIR [--variants NAME ...] [--steps N]

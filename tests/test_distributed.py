@@ -213,3 +213,47 @@ def test_the_tiny_preset_on_two_ranks_of_one_scene_each_equals_one_process(ranks
             assert first[0][key] == pytest.approx(one[0][key], rel=1e-4, abs=1e-5), f"step 1: {key}"
     for a, b in zip(first[1:], one[1:]):
         assert a["total"] == pytest.approx(b["total"], rel=0.01), f"step {a['step']}"
+
+
+@pytest.mark.slow
+def test_ctrl_c_to_torchrun_stops_every_rank_between_steps_and_keeps_a_checkpoint(tmp_path):
+    """A Ctrl-C at the terminal reaches torchrun and both ranks (one process group). The ranks agree to stop after
+    the same step, rank 0 saves it and says so; nothing is left running and last.pt holds a whole step."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from minidetra.checkpoint import read_checkpoint
+
+    out = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+                             "--master_port", str(_free_port()), "-m", "minidetra", "train", "--config", "tiny",
+                             "--out", str(out), "--data", str(DATA), "--steps", "500", "--batch-size", "2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True, env=env)
+    try:
+        deadline = time.monotonic() + 240
+        while not (out / "log.jsonl").is_file() or not (out / "log.jsonl").read_text().strip():
+            assert proc.poll() is None, proc.communicate()[1][-2000:]
+            assert time.monotonic() < deadline, "no step was logged"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGINT)                     # what the terminal does on Ctrl-C
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode != 0
+    lines = [line for line in err.splitlines() if "interrupted at step" in line]
+    assert len(lines) == 1, err[-3000:]                     # rank 0 alone says it
+    step = int(lines[0].split("interrupted at step ")[1].split()[0])
+    assert read_checkpoint(out / "last.pt")["step"] == step >= 2
+    assert not (out / ".lock").exists()
+    deadline = time.monotonic() + 20                         # every rank has ended (a moment after torchrun)
+    while True:
+        try:
+            os.killpg(proc.pid, 0)
+        except ProcessLookupError:
+            break
+        assert time.monotonic() < deadline, "a rank is still running"
+        time.sleep(0.1)
