@@ -4,6 +4,7 @@ seriously -- the suites' own functions are replaced by recorders)."""
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -75,3 +76,31 @@ def test_options_no_chosen_suite_reads_are_one_line_errors(argv, message, capsys
     assert cli.main(["bench", *argv]) == 1
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1
+
+
+def test_scaling_lists_every_cell_and_says_why_one_cannot_run(monkeypatch, capsys):
+    """`bench scaling`: a row per (device present, precision, processes); a cell this machine cannot run carries
+    the reason instead of a figure (checked with a stand-in for the timed training)."""
+    import minidetra.benchmarks.scaling as scaling
+
+    monkeypatch.setattr(scaling, "devices_present", lambda: ["cpu", "cuda"])
+    monkeypatch.setattr(scaling, "throughput", lambda device, precision, processes, *rest: 1.0 + processes)
+    monkeypatch.setattr(scaling.torch.cuda, "device_count", lambda: 1)
+    monkeypatch.setattr(scaling.torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(scaling.torch.cuda, "is_bf16_supported", lambda: True)
+    rows = scaling.bench_scaling("data_tiny", steps=1)
+    cells = [(r["device"], r["precision"], r["processes"]) for r in rows]
+    assert cells == [(d, p, n) for d in ("cpu", "cuda") for p in ("fp32", "bf16") for n in (1, 2)]
+    assert [r["scenes_per_s"] for r in rows if r["device"] == "cpu"] == [2.0, 3.0, 2.0, 3.0]
+    two_gpus = [r["not_run"] for r in rows if r["device"] == "cuda" and r["processes"] == 2]
+    assert all(reason and "2 GPUs" in reason for reason in two_gpus)
+    scaling.print_report(rows, 1, 2)
+    assert "n/a" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_scaling_measures_one_and_two_processes_through_the_real_training():
+    from minidetra.benchmarks.scaling import throughput
+
+    data = Path(__file__).resolve().parents[1] / "data_tiny"
+    assert throughput("cpu", "fp32", 1, 1, data, 1) > 0 and throughput("cpu", "fp32", 2, 1, data, 2) > 0

@@ -8,6 +8,7 @@ Suites and what they print:
                throughput, evaluation time on the val split
     train      the tiny training step stage by stage, GFLOP per step and the share of the matmul rate;
                `bench train --compare REV` also times git revision REV side by side
+    scaling    training scenes/s on every device present, fp32 and bf16, in 1 and 2 processes (DDP)
     metrics    time to score predictions
     data       generation, loading and collating scenes
 
@@ -15,7 +16,7 @@ No suite named: all of them. Options go to the suites that read them (each optio
 that none of the chosen suites reads is an error. Every repeated timing is `minidetra.benchmarks.timing.time_call`.
 Quick runs (smoke tests, nothing timed seriously): `encoders --preset tiny --repeats 1 --no-backward`,
 `attention --preset tiny --repeats 1 --no-memory`, `model --preset tiny`, `train --steps 1`,
-`metrics --scenes 2 --blocks 1`, `data --scenes 1 --batch 1`.
+`scaling --steps 1`, `metrics --scenes 2 --blocks 1`, `data --scenes 1 --batch 1`.
 """
 from __future__ import annotations
 
@@ -84,6 +85,13 @@ def _train(args: argparse.Namespace) -> None:
         print_compare(compare(args.compare, args.data, threads, steps), threads, steps)
 
 
+def _scaling(args: argparse.Namespace) -> None:
+    from minidetra.benchmarks.scaling import bench_scaling, print_report
+    threads, steps = args.threads or 2, args.steps or 5
+    print("\n=== scaling", flush=True)
+    print_report(bench_scaling(args.data, steps, threads), steps, threads)
+
+
 def _metrics(args: argparse.Namespace) -> None:
     from minidetra.benchmarks.metrics import bench_metrics, print_report
     print("\n=== metrics", flush=True)
@@ -108,6 +116,7 @@ SUITES: dict[str, Suite] = {
     "attention": Suite(_attention, ("threads", "repeats", "preset", "no_memory", "memory_budget_gb")),
     "model": Suite(_model, ("threads", "preset", "checkpoint")),
     "train": Suite(_train, ("threads", "steps", "checkpoint", "compare", "device", "precision")),
+    "scaling": Suite(_scaling, ("threads", "steps")),
     "metrics": Suite(_metrics, ("threads", "scenes", "blocks", "queries")),
     "data": Suite(_data, ("scenes", "batch")),
 }
@@ -123,7 +132,7 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, default=Path("data_tiny"), metavar="DIR",
                    help="data folder (all suites; default data_tiny)")
     p.add_argument("--threads", type=int, metavar="N",
-                   help="torch intra-op threads (encoders, model, train: default 2; attention, metrics: 1; "
+                   help="torch intra-op threads (encoders, model, train, scaling: default 2; attention, metrics: 1; "
                         "the map encoder: torch's choice)")
     p.add_argument("--repeats", type=int, metavar="N",
                    help="at least this many timed calls per figure after one warm-up (encoders: 5, attention: 3; "
@@ -133,7 +142,7 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", type=Path, metavar="CKPT",
                    help="tiny checkpoint: the weights evaluated (model) or trained from (train); default untrained")
     p.add_argument("--steps", type=int, metavar="N",
-                   help="timed training steps after one warm-up step (train; default 5)")
+                   help="timed training steps after one warm-up step (train, scaling; default 5)")
     p.add_argument("--compare", metavar="REV",
                    help="also time git revision REV side by side with the working tree and print the ratio (train)")
     p.add_argument("--no-backward", action="store_true",
