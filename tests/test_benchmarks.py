@@ -98,9 +98,9 @@ def test_scaling_lists_every_cell_and_says_why_one_cannot_run(monkeypatch, capsy
     assert "n/a" in capsys.readouterr().out
 
 
-@pytest.mark.slow
-def test_scaling_measures_one_and_two_processes_through_the_real_training():
+def test_scaling_measures_through_the_real_training():
+    """One real cell (1 process, 1 step after the first); the 2-process cells train as tests/test_distributed.py
+    does, so the suite does not spawn a third pair of ranks for a benchmark."""
     from minidetra.benchmarks.scaling import throughput
 
-    data = Path(__file__).resolve().parents[1] / "data_tiny"
-    assert throughput("cpu", "fp32", 1, 1, data, 1) > 0 and throughput("cpu", "fp32", 2, 1, data, 2) > 0
+    assert throughput("cpu", "fp32", 1, 1, Path(__file__).resolve().parents[1] / "data_tiny", 1) > 0
