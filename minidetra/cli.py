@@ -29,8 +29,8 @@ from typing import Callable, Sequence
 
 from minidetra.atomic import WriteError, atomic_write
 from minidetra.config import WorldConfig
-from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, check_data, manifest_text, new_manifest,
-                               read_manifest, save_scene, scene_file_name, scene_seed)
+from minidetra.data.io import (DataError, MANIFEST_NAME, SPLITS, check_data, manifest_text, manifest_world,
+                               new_manifest, read_manifest, save_scene, scene_file_name, scene_seed)
 from minidetra.errors import Interrupted, MinidetraError, UsageError
 
 
@@ -150,8 +150,6 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
 def _scene_world(scene: Path) -> WorldConfig:
     """The settings of the data folder a scene file lies in (DIR/<split>/scene.npz): its RoI is drawn. A scene
     outside a data folder gets the toy world's."""
-    from minidetra.data.io import manifest_world
-
     folder = scene.resolve().parent.parent
     if not (folder / MANIFEST_NAME).is_file():
         return WorldConfig()

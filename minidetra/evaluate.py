@@ -126,9 +126,9 @@ def evaluate_checkpoint(checkpoint: str | Path, data_dir: str | Path = "data_tin
     dataset = SceneDataset(data_dir, split)
     if len(dataset) == 0:
         raise DataError(Path(data_dir) / MANIFEST_NAME, f"split '{split}' holds no scenes; nothing to evaluate")
-    if waypoint_mismatch(cfg.model, dataset.world):
-        raise DataError(Path(data_dir) / MANIFEST_NAME, f"{waypoint_mismatch(cfg.model, dataset.world)} "
-                                                       f"({checkpoint})")
+    other_waypoints = waypoint_mismatch(cfg.model, dataset.world)
+    if other_waypoints:
+        raise DataError(Path(data_dir) / MANIFEST_NAME, f"{other_waypoints} ({checkpoint})")
     dataset.transform = scene_transform(cfg, dataset.world, rotate_deg)
     mismatch = roi_mismatch(cfg, dataset.world, checkpoint, data_dir)
     if mismatch:

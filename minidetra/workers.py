@@ -65,19 +65,21 @@ def run_each(fn: Callable, jobs: Sequence, workers: int, name: Callable[[object]
         for process in running.values():
             process.terminate()                          # SIGTERM: a training saves and ends between two steps
 
-    def take(index: int, error: str | None, value: object) -> None:
+    def take(index: int, kind: str, value: object) -> None:
+        """One job's message from `_run_one`: kind "done" (value: its result), "interrupted" or "failed" (value:
+        the one-line error)."""
         nonlocal failure
         if index not in running:                         # already counted as ended without a result
             return
         running.pop(index).join()
-        if error is None:
+        if kind == "done":
             results[index] = value
             if on_result is not None:
                 on_result(value)
-        elif error.startswith("interrupted") or stop == "interrupt":
+        elif kind == "interrupted" or stop == "interrupt":
             ask_to_stop("interrupt")
         else:
-            failure = failure or f"{name(jobs[index])}: {error}"
+            failure = failure or f"{name(jobs[index])}: {value}"
             ask_to_stop("failure")
 
     def receive(timeout: float) -> None:
@@ -102,7 +104,7 @@ def run_each(fn: Callable, jobs: Sequence, workers: int, name: Callable[[object]
                     if process.exitcode is not None:     # ended: its message, if it sent one, is in the pipe
                         receive(5.0)
                     if index in running and process.exitcode is not None:
-                        take(index, f"ended without a result (exit status {process.exitcode})", None)
+                        take(index, "failed", f"ended without a result (exit status {process.exitcode})")
             except KeyboardInterrupt:
                 if stop == "interrupt":                  # the second Ctrl-C: at once
                     for process in running.values():
@@ -124,7 +126,8 @@ def run_each(fn: Callable, jobs: Sequence, workers: int, name: Callable[[object]
 
 
 def _run_one(fn: Callable, index: int, job: object, messages) -> None:
-    """One job of `run_each`, in its own process: (index, error or None, result) goes back to the parent."""
+    """One job of `run_each`, in its own process: (index, kind, result or one-line error) goes back to the parent
+    (`run_each.take`)."""
     import signal
     import traceback
 
@@ -132,12 +135,12 @@ def _run_one(fn: Callable, index: int, job: object, messages) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)         # Ctrl-C is the parent's to pass on (as SIGTERM)
     try:
-        message = (index, None, fn(job))
+        message = (index, "done", fn(job))
     except Interrupted as err:
-        message = (index, f"interrupted: {err}", None)
+        message = (index, "interrupted", str(err))
     except MinidetraError as err:
-        message = (index, str(err), None)
+        message = (index, "failed", str(err))
     except BaseException as err:                         # a bug: its traceback for the terminal, one line back
         traceback.print_exc()
-        message = (index, f"{type(err).__name__}: {err}", None)
+        message = (index, "failed", f"{type(err).__name__}: {err}")
     messages.put(message)

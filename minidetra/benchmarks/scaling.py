@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-PRECISION_NAMES = ("fp32", "bf16")
+from minidetra.config import PRECISIONS
 
 
 def devices_present() -> list[str]:
@@ -99,7 +99,7 @@ def bench_scaling(data: str | Path, steps: int = 5, threads: int = 2) -> list[di
     """One row per (device, precision, processes): scenes/s, or the reason it was not run."""
     rows = []
     for device in devices_present():
-        for precision in PRECISION_NAMES:
+        for precision in PRECISIONS:
             for processes in (1, 2):
                 reason = why_not(device, precision, processes)
                 rate = None if reason else throughput(device, precision, processes, steps, data, threads)
