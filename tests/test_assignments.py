@@ -20,6 +20,7 @@ from minidetra.assignments import (ASSIGNMENTS, Assignment, GradeError, MarkerEr
                                    format_table, grade, make_student_version, parse_source, region_outputs,
                                    repository_files)
 from minidetra.assignments.__main__ import main
+from minidetra.assignments.notebooks import defined_functions, later_reads
 
 REPO = Path(__file__).resolve().parents[1]
 TOOLING = ("minidetra/assignments/", "tests/test_assignments.py", "docs/instructors.md")
@@ -443,6 +444,30 @@ def test_a_student_notebook_runs_under_nbval(tmp_path):
 reference_only = pytest.mark.skipif((REPO / ".assignments.json").is_file(),
                                     reason="a student version has no solution regions")
 ALL = [a.name for a in ASSIGNMENTS]
+
+
+def data_read_below_solution_cells(notebook: Path) -> list[str]:
+    """For each solution cell of `notebook`, the names other than its functions that the cells below it read
+    from it, as "cell N: names"."""
+    cells = json.loads(notebook.read_text(encoding="utf-8"))["cells"]
+    tagged = {i for i, c in enumerate(cells) if "solution" in c.get("metadata", {}).get("tags", [])}
+    code = [(i, "".join(c["source"])) for i, c in enumerate(cells) if c["cell_type"] == "code" and i not in tagged]
+    problems = []
+    for i in sorted(tagged):
+        removed = "".join(cells[i]["source"])
+        data = [n for n in later_reads(removed, [s for j, s in code if j > i]) if n not in defined_functions(removed)]
+        if data:
+            problems.append(f"cell {i}: {', '.join(data)}")
+    return problems
+
+
+@reference_only
+@pytest.mark.parametrize("notebook", sorted(p.name for p in (REPO / "notebooks").glob("*.ipynb")))
+def test_the_cells_below_a_solution_cell_read_only_its_functions(notebook):
+    """A solution cell holds the learner's inline solution and its check. The demo data and minidetra's
+    results that later cells use are made in a cell before it, so that a student version runs past the stub
+    (the stub names only the inline functions the cells below call, for the student to write)."""
+    assert data_read_below_solution_cells(REPO / "notebooks" / notebook) == []
 
 
 @pytest.fixture(scope="module")

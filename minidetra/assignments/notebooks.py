@@ -229,6 +229,33 @@ def _wrapped(words: list[str], prefix: str, width: int = 110) -> list[str]:
     return lines + [line]
 
 
+def _imports(tree: ast.Module | None) -> list[ast.stmt]:
+    return [] if tree is None else [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
+
+
+def later_reads(removed: str, later: list[str]) -> list[str]:
+    """The names that the cells `later` (sources, in order) read from the cell `removed` before binding them
+    themselves: what a student version that leaves `removed` out must define again. Its imports do not count
+    (the stub keeps them)."""
+    tree = _parse(removed)
+    imported = _bound(ast.Module(body=_imports(tree), type_ignores=[]))
+    reads, needed = _ReadsFirst({n for n in _bound(tree) if n not in imported}), []
+    for source in later:
+        reads.read = []
+        later_tree = _parse(source)
+        if later_tree is not None:
+            reads.visit(later_tree)
+        needed += [n for n in reads.read if n not in needed]
+    return needed
+
+
+def defined_functions(source: str) -> set[str]:
+    """The functions and classes a cell defines at top level."""
+    tree = _parse(source)
+    return set() if tree is None else {n.name for n in tree.body
+                                       if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef))}
+
+
 def stub_source(assignment: Assignment, removed: str, later: list[str], same_notebook: bool) -> str:
     """The source of the stub that replaces a solution cell of `assignment`.
 
@@ -236,15 +263,8 @@ def stub_source(assignment: Assignment, removed: str, later: list[str], same_not
     version keeps; same_notebook: whether the notebook is the assignment's own (the stub then says "section ...
     above")."""
     tree = _parse(removed)
-    kept = [] if tree is None else [n for n in tree.body if isinstance(n, (ast.Import, ast.ImportFrom))]
-    defined = [n for n in _bound(tree) if n not in _bound(ast.Module(body=kept, type_ignores=[]))]
-    reads, needed = _ReadsFirst(set(defined)), []
-    for source in later:
-        reads.read = []
-        later_tree = _parse(source)
-        if later_tree is not None:
-            reads.visit(later_tree)
-        needed += [n for n in reads.read if n not in needed]
+    kept = _imports(tree)
+    needed = later_reads(removed, later)
     where = (f"section '{assignment.section}' above" if same_notebook
              else f"{assignment.notebook}, section '{assignment.section}'")
     lines = [f"# Assignment {assignment.name}: the student version leaves out the inline solution that stood here.",

@@ -39,7 +39,7 @@ a map, a category AV2 does not have. A sweep that cannot make a scene is skipped
 silently): the reasons go into `av2_sources.json` and onto the command's output.
 
 Differences from the toy world (and what the scene format cannot hold)
-  * Frame: AV2's egovehicle frame, kept as it is. Its origin is not on the ground (the ground lies about 0.3 m
+  * Frame: AV2's egovehicle frame, kept as it is. Its origin is not on the ground (the road lies some decimetres
     below it; notebook 13 measures it), unlike the toy world's.
   * `history` has no validity mask: a slot where the track is not annotated repeats the nearest annotated pose
     (the scene's record counts such objects). `ego_future` has none either (see 3).

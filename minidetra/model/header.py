@@ -23,8 +23,8 @@ g = floor(sqrt(N)) (paper: 20 x 20 = 400 = N), heading 0, a typical car size `GR
 the N - g^2 queries left over are invalid.
 
 Differences from the paper: the paper gives four layers per tower at C = 128; tiny uses `header_tower_layers`
-= 2 at 64 channels. The paper does not say how many pixels enter NMS (we take `pre_nms_topk`), nor what fills
-the queries NMS leaves over (see above), nor how the box branch is initialised (its output bias starts at a
+= 2 at `header_channels` = 48. The paper does not say how many pixels enter NMS (we take `pre_nms_topk`), nor what
+fills the queries NMS leaves over (see above), nor how the box branch is initialised (its output bias starts at a
 4.5 m x 2 m box heading along +x; the score bias at a prior probability of 0.01, as RetinaNet does).
 """
 from __future__ import annotations
