@@ -1,9 +1,11 @@
-"""The exercise checks of notebook 13 (`minidetra/exercises/nb13.py`): each fails on the notebook's own scaffold
-(read from the notebook and run) and on plausible wrong answers, with the message that points at the mistake,
-and passes on a correct answer. The correct answers live here, not in the notebook.
+"""The exercise checks of notebooks 11 and 13 (`minidetra/exercises/nb11.py`, `nb13.py`): each fails on the
+notebook's own scaffold (read from the notebook and run) and on plausible wrong answers, with the message that
+points at the mistake, and passes on a correct answer. The correct answers live here, not in the notebooks.
 """
 from __future__ import annotations
 
+import json
+import re
 from collections import deque
 
 import numpy as np
@@ -12,9 +14,9 @@ import pytest
 from minidetra.config import get_config
 from minidetra.data import SceneDataset
 from minidetra.data.av2_convert import convert_logs
-from minidetra.exercises import nb13
+from minidetra.exercises import nb11, nb13
 from minidetra.map.lane_graph import LaneGraphTransform
-from test_exercises_early import DATA, fails, scaffold
+from test_exercises_early import DATA, REPO, fails, scaffold
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +26,77 @@ def av2_scenes(tmp_path_factory) -> list[dict]:
     return list(SceneDataset(out, "val"))
 
 
-# --- exercise 1 -------------------------------------------------------------------------------------------------
+# --- notebook 11, exercise 1 -----------------------------------------------------------------------------------
+
+def _apart(a, b):
+    return min(a) > max(b) or min(b) > max(a)
+
+
+def verdict(ours, full, paper_value, paper_full):
+    if any(v is None for v in (*ours, *full)):
+        return "n/a"
+    if len(ours) < 2:
+        return "pending"
+    if len(full) < 2 or not _apart(ours, full):
+        return "within noise"
+    if paper_value is None or paper_full is None:
+        return "no paper number"
+    if paper_value == paper_full:
+        return "no paper change"
+    return "reproduced" if (np.mean(ours) > np.mean(full)) == (paper_value > paper_full) else "contradicted"
+
+
+def verdict_by_means(ours, full, paper_value, paper_full):   # the old rule: |mean diff| > spread
+    if any(v is None for v in (*ours, *full)):
+        return "n/a"
+    if len(ours) < 2:
+        return "pending"
+    if abs(np.mean(ours) - np.mean(full)) <= max(full) - min(full):
+        return "within noise"
+    return verdict(ours, full, paper_value, paper_full)
+
+
+def verdict_touching_apart(ours, full, paper_value, paper_full):
+    if not any(v is None for v in (*ours, *full)) and len(ours) >= 2 and len(full) >= 2 and \
+            (min(ours) >= max(full) or min(full) >= max(ours)):
+        return verdict([v + 1e9 * (1 if min(ours) >= max(full) else -1) for v in ours], full, paper_value,
+                       paper_full)
+    return verdict(ours, full, paper_value, paper_full)
+
+
+def verdict_against_the_paper(ours, full, paper_value, paper_full):          # the directions compared backwards
+    result = verdict(ours, full, paper_value, paper_full)
+    return {"reproduced": "contradicted", "contradicted": "reproduced"}.get(result, result)
+
+
+def verdict_without_pending(ours, full, paper_value, paper_full):
+    result = verdict(ours * 2 if len(ours) == 1 else ours, full, paper_value, paper_full)
+    return result
+
+
+@pytest.fixture(scope="module")
+def paper_table():
+    """The paper's rows as notebook 11 quotes them (its PAPER dict, read from the notebook's source)."""
+    cells = json.loads((REPO / "notebooks" / "11_ablations.ipynb").read_text())["cells"]
+    source = next("".join(c["source"]) for c in cells if "PAPER = {" in "".join(c["source"]))
+    block = source[source.index("PAPER = {"):source.index("}", source.index("PAPER = {")) + 1]
+    namespace: dict = {}
+    exec(re.sub(r"#.*", "", block), namespace)
+    return namespace["PAPER"]
+
+
+def test_nb11_exercise_1_verdict(paper_table):
+    table = json.loads((REPO / "results" / "ablations_1500.json").read_text())
+    check = nb11.check_exercise_1
+    fails(check, scaffold("11", "exercise-11-scaffold-1")["verdict"], table, paper_table, match="not written")
+    fails(check, verdict_by_means, table, paper_table, match="ranges over seeds do not overlap|compare directions")
+    fails(check, verdict_touching_apart, table, paper_table, match="touching ranges overlap|ranges that touch")
+    fails(check, verdict_against_the_paper, table, paper_table, match="compare directions")
+    fails(check, verdict_without_pending, table, paper_table, match="says nothing about its own noise")
+    check(verdict, table, paper_table)
+
+
+# --- notebook 13, exercise 1 -------------------------------------------------------------------------------------------------
 
 def thin_per_sweep(points, keep, seed):
     rng = np.random.default_rng(seed)
@@ -65,7 +137,7 @@ def test_nb13_exercise_1_thin_per_sweep(av2_scenes):
     nb13.check_exercise_1(thin_per_sweep, av2_scenes)
 
 
-# --- exercise 2 -------------------------------------------------------------------------------------------------
+# --- notebook 13, exercise 2 -------------------------------------------------------------------------------------------------
 
 def lift_to_ground(scene):
     points = np.array(scene["points"], copy=True)
@@ -99,7 +171,7 @@ def test_nb13_exercise_2_lift_to_ground(av2_scenes):
     assert all(s["points"][:, 2].min() < -0.2 for s in av2_scenes)          # the scenes given were not lifted
 
 
-# --- exercise 3 -------------------------------------------------------------------------------------------------
+# --- notebook 13, exercise 3 -------------------------------------------------------------------------------------------------
 
 def _bfs_hops(graph, both_ways=True, count_nodes=False):
     m = len(graph["node_pose"])
