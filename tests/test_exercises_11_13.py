@@ -69,9 +69,8 @@ def verdict_against_the_paper(ours, full, paper_value, paper_full):          # t
     return {"reproduced": "contradicted", "contradicted": "reproduced"}.get(result, result)
 
 
-def verdict_without_pending(ours, full, paper_value, paper_full):
-    result = verdict(ours * 2 if len(ours) == 1 else ours, full, paper_value, paper_full)
-    return result
+def verdict_without_pending(ours, full, paper_value, paper_full):      # one seed taken as a range of width 0
+    return verdict(ours * 2 if len(ours) == 1 else ours, full, paper_value, paper_full)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,6 @@ came, and a hint; it never prints the answer.
 """
 from __future__ import annotations
 
-from collections import Counter
 from typing import Callable, Sequence
 
 import numpy as np
