@@ -14,7 +14,8 @@ DIR/results.md hold the tables: the final block's metrics, plus -- because a sho
 recall at which the forecasting metrics are defined -- the forecasting metrics at 50 % recall and the loss terms
 on the split. Rerunning the same command reuses every finished run (same job: variant, seed, steps, data,
 split, config) and resumes a half-finished one from its last checkpoint (every CKPT_EVERY steps), so a long
-ablation can be spread over several sittings.
+ablation can be spread over several sittings. A run folder that holds another job's run is never overwritten
+unasked: the command stops first and names it (``--replace`` deletes and retrains such runs).
 
 Variants (paper row in brackets):
 
@@ -157,15 +158,65 @@ def finished_row(job: tuple) -> dict | None:
 
 
 def same_job(stored: dict | None, key: dict) -> bool:
-    """Whether a stored job record is `key`'s job. The configs are compared as `Config`s, so a record written
-    before a config field was added (the field then takes its default) still matches."""
-    if not isinstance(stored, dict) or {k: v for k, v in stored.items() if k != "config"} != \
-            {k: v for k, v in key.items() if k != "config"}:
-        return False
+    """Whether a stored job record is `key`'s job (`job_differences` is empty)."""
+    return not job_differences(stored, key)
+
+
+PATH_KEYS = ("data", "val_data")
+
+
+def job_differences(stored: dict | None, key: dict) -> list[str]:
+    """The fields in which a stored job record differs from `key`, e.g. ["steps 200, not 1500"]; empty for the
+    same job. The data folders are compared as the folders they name (so "runs/d" run from the repository and
+    "/work/repo/runs/d" are one folder), the configs as `Config`s (so a record written before a config field was
+    added -- the field then takes its default -- still matches)."""
+    if not isinstance(stored, dict):
+        return ["no job record"]
+    differ = []
+    for k in sorted(set(stored) | set(key)):
+        if k == "config":
+            continue
+        a, b = stored.get(k), key.get(k)
+        same = (a is not None and b is not None and Path(a).resolve() == Path(b).resolve()) if k in PATH_KEYS \
+            else a == b
+        if not same:
+            differ.append(f"{k} {a}, not {b}")
     try:
-        return from_dict(Config, stored["config"]) == from_dict(Config, key["config"])
+        a, b = (_leaves(to_dict(from_dict(Config, r["config"]))) for r in (stored, key))
     except (KeyError, TypeError, ValueError):            # a field this version does not know: another job
-        return False
+        return differ + ["config"]
+    named = {d.split()[0] for d in differ}               # train.steps is said by "steps" already
+    return differ + [f"{k} {a.get(k)}, not {b.get(k)}" for k in sorted(set(a) | set(b))
+                     if a.get(k) != b.get(k) and k.rsplit(".", 1)[-1] not in named]
+
+
+def _leaves(tree: dict, prefix: str = "") -> dict[str, Any]:
+    """{"model.num_blocks": 3, ...}: the leaves of a nested dict by their dotted paths."""
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        out.update(_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def conflict(job: tuple) -> str | None:
+    """Why the run folder of `job` holds another job's run (finished, or stopped half-way with its checkpoints),
+    in one line naming the folder; None when the folder is empty, missing or holds this very job."""
+    run = Path(job[2]) / job[0] / f"seed{job[7]}"
+    for record, what in (("eval.json", "finished"), ("job.json", "half-done")):
+        if (run / record).is_file():
+            stored = json.loads((run / record).read_text())
+            differ = job_differences(stored.get("job") if record == "eval.json" else stored, job_key(job))
+            return f"{run} holds a {what} run of another job ({'; '.join(differ)})" if differ else None
+    return None
+
+
+def clear_run(job: tuple) -> None:
+    """Delete the files of `job`'s run folder (what an earlier run wrote there) so that it trains afresh."""
+    run = Path(job[2]) / job[0] / f"seed{job[7]}"
+    if run.is_dir():
+        for f in run.iterdir():
+            if f.is_file():
+                f.unlink()
 
 
 def run_variant(job: tuple) -> dict:
@@ -173,8 +224,9 @@ def run_variant(job: tuple) -> dict:
 
     job = (name, steps, out, data, val_data, threads, keep_weights, seed, split[, device, precision]). The run lives in
     out/<name>/seed<seed>/. Its ``eval.json`` is reused only when its ``job`` record -- everything that decides
-    the result: variant, seed, steps, data, evaluation split and the full config -- equals this job's; otherwise
-    (another --steps, --data, ...) the variant is trained again.
+    the result: variant, seed, steps, data, evaluation split and the full config -- equals this job's. A folder
+    that holds another job's run (another --steps, --data, ...) is a `UsageError`, and nothing in it is touched:
+    `run_ablations(..., replace=True)` clears it first.
     """
     from minidetra.model.detra import DeTra, count_parameters
     from minidetra.train import train
@@ -188,12 +240,11 @@ def run_variant(job: tuple) -> dict:
     row = finished_row(job)
     if row is not None:
         return row
+    why = conflict(job)
+    if why is not None:                                  # hours of someone's training: never deleted unasked
+        raise UsageError(why)
     # a run of this very job that stopped half-way (Ctrl-C, end of a session) continues from its last checkpoint
-    resume = started.is_file() and same_job(json.loads(started.read_text()), key) and (run / "last.pt").is_file()
-    if run.exists() and not resume:                      # made for another job: start again
-        for f in run.iterdir():
-            if f.is_file():
-                f.unlink()
+    resume = started.is_file() and (run / "last.pt").is_file()
     run.mkdir(parents=True, exist_ok=True)
     if not resume:
         write_text_atomic(started, json.dumps(key, indent=2) + "\n")
@@ -228,7 +279,7 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
                   jobs: int = 2, data: str | Path = "data_tiny", keep_weights: bool = False,
                   val_data: str | Path = "data_tiny", seeds: Sequence[int] = (0,), split: str = "val",
                   variant_seeds: int | None = None, collect: bool = False, device: str = "cpu",
-                  precision: str = "fp32") -> dict:
+                  precision: str = "fp32", replace: bool = False) -> dict:
     """Train `variants` on data/train and evaluate them on val_data/split (in `jobs` processes of one thread
     each); write results.json (a row per variant and seed) and results.md.
 
@@ -238,7 +289,8 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
     has its noise floor first and then a whole table per seed. With `collect`, nothing is trained: the tables
     hold the runs of this job that are finished, and ``missing`` lists the others. `device` and `precision` go to
     every variant's training (`minidetra.train.train`; the precision through the config) and `device` to its
-    evaluation.
+    evaluation. A run folder that holds another job's run stops the ablation before anything is trained (a
+    `UsageError` naming the folder and what differs), unless `replace`: then that run is deleted and trained again.
     """
     for name in variants:
         variant_config(name, steps)                      # fail early on an unknown name
@@ -252,6 +304,13 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
     order += [(name, seed) for seed in seeds[:k] for name in variants if name != "full"]
     work = [(name, steps, str(out), str(data), str(val_data), threads, keep_weights, seed, split, device, precision)
             for name, seed in order]
+    if not collect:
+        clashes = [(job, why) for job in work if (why := conflict(job)) is not None]
+        if clashes and not replace:
+            more = f" (and {len(clashes) - 1} more)" if len(clashes) > 1 else ""
+            raise UsageError(f"{clashes[0][1]}{more}: give another --out, or --replace to delete and train again")
+        for job, _ in clashes:
+            clear_run(job)
     start = time.perf_counter()
 
     def report(row: dict) -> dict:
@@ -416,7 +475,7 @@ def run_ablate(args: argparse.Namespace) -> int:
         return 1
     results = run_ablations(args.out, args.steps, args.variants, args.jobs, args.data, args.keep_weights,
                             args.val_data, args.seeds, args.split, args.variant_seeds, args.collect,
-                            args.device, args.precision)
+                            args.device, args.precision, args.replace)
     print((args.out / "results.md").read_text())
     print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} "
           f"({results['wall_s'] / 60:.1f} min of training)")
@@ -445,6 +504,9 @@ def add_ablate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--collect", action="store_true",
                    help="train nothing: write the tables of the runs of this job finished so far (a partial table "
                         "lists the missing runs)")
+    p.add_argument("--replace", action="store_true",
+                   help="delete and train again the runs in DIR made for another job (another --steps, --data, "
+                        "...); without it such a run stops the ablation before anything is trained")
     p.add_argument("--split", default="val", help="split of --val-data that evaluates the variants (default val)")
     from minidetra.devices import add_device_options
     add_device_options(p)

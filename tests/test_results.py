@@ -17,6 +17,7 @@ from minidetra.ablations import DEFAULT_VARIANTS, TABLE_KEYS, VARIANTS, variant_
 from minidetra.baselines import (VelocityConfig, cascade_prediction, constant_velocity_traj,  # noqa: E402
                                  trail_speed)
 from minidetra.config import get_config  # noqa: E402
+from minidetra.errors import UsageError  # noqa: E402
 from minidetra.explore import ALL_MODES, explore, select_prediction  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -368,7 +369,8 @@ def test_target_checks_and_report_cells_on_hand_made_results():
 
 
 def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
-    """A variant's eval.json is reused for the same job; another --steps (or seed) trains it again."""
+    """A variant's eval.json is reused for the same job (its data folders named relatively or absolutely); a
+    folder holding another --steps stops the ablation, its files untouched, unless --replace trains it again."""
     import minidetra.ablations as ablations
     import minidetra.train as train_module
 
@@ -385,12 +387,22 @@ def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
     job = lambda steps, seed: ("full", steps, str(tmp_path), "data_tiny", "data_tiny", 1, False, seed, "val")
     first = ablations.run_variant(job(5, 0))
     assert ablations.run_variant(job(5, 0)) == first and trained == [(5, 0)]     # same job: reused
-    ablations.run_variant(job(7, 0))                                              # another budget: trained again
+    monkeypatch.chdir(ROOT)
+    absolute = ("full", 5, str(tmp_path), str(DATA), str(DATA), 1, False, 0, "val")
+    assert ablations.run_variant(absolute) == first and trained == [(5, 0)]      # the same folders, named apart
+    done = tmp_path / "full" / "seed0" / "eval.json"
+    before = done.read_bytes()
+    monkeypatch.setattr(ablations, "format_markdown", lambda results: "")
+    with pytest.raises(UsageError, match=r"full/seed0 holds a finished run of another job \(steps 5, not 7;"):
+        ablations.run_variant(job(7, 0))                                          # another budget: refused ...
+    with pytest.raises(UsageError, match="--replace"):
+        ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, data="data_tiny", seeds=(0,))
+    assert done.read_bytes() == before and trained == [(5, 0)]                    # ... and nothing lost
+    ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, data="data_tiny", seeds=(0,), replace=True)
     ablations.run_variant(job(5, 1))                                              # another seed: its own run
     assert trained == [(5, 0), (7, 0), (5, 1)]
-    assert json.loads((tmp_path / "full" / "seed0" / "eval.json").read_text())["steps"] == 7
+    assert json.loads(done.read_text())["steps"] == 7
     assert not list(tmp_path.glob("full/seed*/*.pt"))                             # weights removed by default
-    monkeypatch.setattr(ablations, "format_markdown", lambda results: "")
     partial = ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, seeds=(0, 1), collect=True)
     assert trained == [(5, 0), (7, 0), (5, 1)]                                    # --collect trains nothing
     assert [row["seed"] for row in partial["variants"]] == [0] and partial["missing"] == ["full seed 1"]
