@@ -211,12 +211,19 @@ def conflict(job: tuple) -> str | None:
 
 
 def clear_run(job: tuple) -> None:
-    """Delete the files of `job`'s run folder (what an earlier run wrote there) so that it trains afresh."""
+    """Delete what an earlier ablation run wrote into `job`'s run folder (its records, log and weights), so that
+    it trains afresh; a file of another name there is a `UsageError`, and then nothing is deleted."""
+    from minidetra.train import CONFIG_NAME, DATA_NAME, LAST_NAME, LOCK_NAME, LOG_NAME
+
     run = Path(job[2]) / job[0] / f"seed{job[7]}"
-    if run.is_dir():
-        for f in run.iterdir():
-            if f.is_file():
-                f.unlink()
+    ours = {"eval.json", "job.json", CONFIG_NAME, DATA_NAME, LAST_NAME, LOG_NAME}
+    # (a training's lock stays: `train` takes over a stale one and refuses a live one)
+    files = sorted(f for f in run.iterdir() if f.name != LOCK_NAME) if run.is_dir() else []
+    strangers = [f for f in files if not (f.name in ours or (f.name.startswith("ckpt_") and f.suffix == ".pt"))]
+    if strangers:
+        raise UsageError(f"{strangers[0]} was not written by ablate; {run} is not replaced (move it away first)")
+    for f in files:
+        f.unlink()
 
 
 def run_variant(job: tuple) -> dict:

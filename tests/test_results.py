@@ -398,6 +398,11 @@ def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
     with pytest.raises(UsageError, match="--replace"):
         ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, data="data_tiny", seeds=(0,))
     assert done.read_bytes() == before and trained == [(5, 0)]                    # ... and nothing lost
+    (tmp_path / "full" / "seed0" / "notes.txt").write_text("mine")
+    with pytest.raises(UsageError, match="notes.txt was not written by ablate"):    # --replace deletes only ours
+        ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, data="data_tiny", seeds=(0,), replace=True)
+    assert done.read_bytes() == before
+    (tmp_path / "full" / "seed0" / "notes.txt").unlink()
     ablations.run_ablations(tmp_path, 7, ("full",), jobs=1, data="data_tiny", seeds=(0,), replace=True)
     ablations.run_variant(job(5, 1))                                              # another seed: its own run
     assert trained == [(5, 0), (7, 0), (5, 1)]
