@@ -434,6 +434,9 @@ def test_an_interrupted_ablation_run_resumes_exactly(tmp_path, monkeypatch):
     with pytest.raises(train_module.TrainingInterrupted):
         ablations.run_variant(job(tmp_path / "a"))
     assert (tmp_path / "a" / "one_block" / "seed0" / "last.pt").is_file()
+    other = ("one_block", 6, str(tmp_path / "a"), "data_tiny", "data_tiny", 2, False, 0, "val")
+    with pytest.raises(UsageError, match=r"holds a half-done run of another job \(steps 4, not 6"):
+        ablations.run_variant(other)                                              # its checkpoints are kept
     row = ablations.run_variant(job(tmp_path / "a"))
     assert calls == [False, True] and row["resumed"] is True
     monkeypatch.setattr(train_module, "train", real_train)
