@@ -155,6 +155,9 @@ class LossConfig:
     focal_alpha: float = 0.25
     focal_gamma: float = 2.0
     tp_iou: float = 0.5               # forecasting loss only for matches with IoU > tp_iou
+    # weight of an L1 term on the header's boxes in L_init (not in the paper: 0 is its L_init = focal + IoU). The
+    # IoU loss cannot tell (l, w, theta) from (w, l, theta + pi/2); see minidetra/losses/init_loss.py.
+    init_l1: float = 0.0
     # Hungarian matching cost weights (the paper does not give them): focal class cost + L1 + (-gIoU).
     # L1 is in metres on (x, y, l, w) plus sin/cos of theta, so 0.2 makes a 5 m offset cost about as much
     # as the whole range of the gIoU term.
@@ -176,6 +179,7 @@ class TrainConfig:
     # scene augmentation (minidetra.data.augment); the paper describes none, so the `paper` preset has it off
     augment_rotate: bool = False      # rotate every training scene about the ego by an angle ~ U[-pi, pi)
     augment_reflect: bool = False     # mirror it (y -> -y) with probability 0.5 (left-hand traffic)
+    augment_quarter: float = 0.0      # share of the rotated scenes turned by a multiple of pi/2 instead (no crop)
     # "fp32" or "bf16": bf16 autocasts the forward pass (minidetra.devices; boxes, losses, metrics stay fp32). It is
     # part of the config because it changes the numbers a run produces. The device is not: a checkpoint must load
     # and a run must resume on any machine (a CUDA run on a laptop's CPU), and where a run computes is not what it is.
@@ -183,6 +187,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check_choice("precision", self.precision, PRECISIONS)
+        if not 0.0 <= self.augment_quarter <= 1.0:
+            raise ValueError(f"augment_quarter must lie in [0, 1], got {self.augment_quarter}")
 
 
 @dataclass(frozen=True)
@@ -240,8 +246,11 @@ def tiny() -> Config:
     * C = 48 LiDAR/header channels and K = 2 dynamic-conv kernels instead of 128 and 4, d = 64 instead of 128
       (keeps the shipped checkpoint under 10 MB); N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
     * Fewer heads and graph layers; batch 4 and 2500 steps instead of batch 16 and 240k steps.
-    * Training scenes are rotated about the ego at random (`TrainConfig.augment_rotate`); the paper uses no
-      augmentation that it describes.
+    * Training scenes are rotated about the ego at random (`TrainConfig.augment_rotate`), half of them by a
+      multiple of 90 degrees (`augment_quarter`); the paper uses no augmentation that it describes.
+    * L_init has an L1 term on the header's boxes (`LossConfig.init_l1` = 0.2, the paper's L_init has none): on
+      rotated scenes the IoU loss alone let the header swap length and width and turn the heading by 90 degrees
+      for cars along the ego's y axis (minidetra/losses/init_loss.py).
     """
     lidar = LidarEncoderConfig(roi_half=WorldConfig.roi_half, voxel_size=0.4, channels=48, pointnet_hidden=32,
                                dynamic_kernels=2, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
@@ -254,8 +263,8 @@ def tiny() -> Config:
     # checkpoints/tiny/README.md. Every 2nd step is logged, so that a test can replay the first logged steps in a
     # few seconds.
     train = TrainConfig(steps=2500, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
-                        log_every=2, ckpt_every=250, seed=0, augment_rotate=True)
-    return Config(model=model, loss=LossConfig(), train=train)
+                        log_every=2, ckpt_every=250, seed=0, augment_rotate=True, augment_quarter=0.5)
+    return Config(model=model, loss=LossConfig(init_l1=0.2), train=train)
 
 
 def av2() -> Config:

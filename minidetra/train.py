@@ -411,7 +411,7 @@ def _training_scenes(cfg: Config, data_dir: str | Path | GeneratedScenes, num_sc
         raise DataError(Path(str(data_dir)) / MANIFEST_NAME, mismatch)
     augment = None
     if tc.augment_rotate or tc.augment_reflect:
-        augment = SceneAugment.for_world(dataset.world, rotate=tc.augment_rotate, reflect=tc.augment_reflect)
+        augment = SceneAugment.for_training(dataset.world, tc)
     scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), num_scenes, augment, tc.seed)
     if len(scenes) == 0:
         raise TrainingError(f"{data_dir}: the train split holds no scenes")

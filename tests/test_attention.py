@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from minidetra.model.attention import (ModeSelfAttention, MultiHeadAttention, ObjectSelfAttention,
-                                       TimeSelfAttention, relative_pose_features)
+                                       TimeSelfAttention, _attention, relative_pose_features)
 from minidetra.model.lidar_attention import LidarDeformableAttention, LidarGlobalAttention
 from minidetra.model.map_attention import MapCrossAttention, knn_indices, map_time_steps
 from refinement_inputs import random_inputs, small_cfg
@@ -38,6 +38,34 @@ def block_mask(kind: str, N: int, F: int, T: int, query_valid: torch.Tensor) -> 
         key_real = query_valid[:, n]                                               # (B, L)
         mask = same(f) & same(t) & (key_real[:, None, :] | torch.eye(len(n), dtype=torch.bool))
     return mask.expand(query_valid.shape[0], -1, -1)
+
+
+def naive_attention(q, k, v, valid):
+    """softmax(q k^T / sqrt(dh)) v with invalid pairs at -inf, one batch element and head at a time."""
+    batch = torch.broadcast_shapes(q.shape[:-3], k.shape[:-3], v.shape[:-3])
+    out = torch.empty(*batch, *q.shape[-3:])
+    for index in torch.cartesian_prod(*[torch.arange(n) for n in batch]).reshape(-1, len(batch)).tolist():
+        pick = lambda x: x.expand(*batch, *x.shape[-3:])[tuple(index)]             # noqa: E731
+        qi, ki, vi = pick(q), pick(k), pick(v)                                     # (h, L, dh)
+        mi = valid.expand(*batch, q.shape[-3], q.shape[-2], k.shape[-2])[tuple(index)]
+        for h in range(q.shape[-3]):
+            scores = qi[h] @ ki[h].T / math.sqrt(q.shape[-1])
+            out[tuple(index) + (h,)] = torch.softmax(scores.masked_fill(~mi[h], -math.inf), -1) @ vi[h]
+    return out
+
+
+def test_folded_batch_axes_give_the_attention_of_a_naive_loop():
+    """`_attention` folds any number of batch axes into one (for PyTorch's fused CPU kernel): the result equals a
+    loop over batch elements and heads, with keys shared over a batch axis and a mask broadcast over heads."""
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(2, 3, 4, 2, 5, 8, generator=g)                                # (B, N, F, h, L, dh)
+    k = torch.randn(2, 1, 4, 2, 6, 8, generator=g)                                # shared over the N axis
+    v = torch.randn(2, 1, 4, 2, 6, 8, generator=g)
+    valid = torch.rand(2, 3, 1, 1, 5, 6, generator=g) > 0.3                       # broadcast over F and heads
+    valid[..., 0] = True                                                          # no all-masked row
+    torch.testing.assert_close(_attention(q, k, v, valid, 0.0), naive_attention(q, k, v, valid))
+    torch.testing.assert_close(_attention(q, k, v, None, 0.0),
+                               naive_attention(q, k, v, torch.ones(1, 1, 1, 1, 1, 1, dtype=torch.bool)))
 
 
 @pytest.mark.assignment("factorized_attention")

@@ -267,6 +267,32 @@ def test_same_seed_same_scene_other_seed_other_scene(dataset, scenes) -> None:
     assert off(scenes[0], 3) is scenes[0]
 
 
+def test_quarter_turns_keep_the_whole_scene_and_leave_the_other_draws_alone(dataset, scenes) -> None:
+    """quarter_share q: a share q of the draws is an exact multiple of pi/2 (all four turns occur), the rest the
+    angle that q = 0 draws for the same seed, and the mirrors are q = 0's; a quarter turn keeps every target and
+    every point of a scene (the square RoI maps onto itself), which a generic angle does not."""
+    plain, half = SceneAugment.for_world(dataset.world), SceneAugment.for_world(dataset.world, quarter_share=0.5)
+    draws = [(plain.draw(s), half.draw(s)) for s in range(400)]
+    quarter = [h for p, h in draws if h != p]
+    assert all(p[1] == h[1] for p, h in draws)                                    # the same mirrors
+    assert 0.4 < len(quarter) / len(draws) < 0.6
+    assert {round(a / (np.pi / 2)) for a, _ in quarter} == {-1, 0, 1, 2}
+    assert all(a / (np.pi / 2) == round(a / (np.pi / 2)) for a, _ in quarter)     # exact multiples
+    assert all(abs(SceneAugment.for_world(dataset.world, quarter_share=1.0).draw(s)[0] % (np.pi / 2)) < 1e-12
+               or abs(SceneAugment.for_world(dataset.world, quarter_share=1.0).draw(s)[0] % (np.pi / 2) - np.pi / 2)
+               < 1e-12 for s in range(50))
+    roi = dataset.world.roi_half
+    for scene in scenes:
+        in_roi = int((np.abs(scene["points"][:, :2]) <= roi).all(axis=1).sum())   # the grid's points
+        for angle in (np.pi / 2, np.pi, -np.pi / 2):
+            out = rotate_scene(scene, angle, roi)
+            assert len(out["boxes"]) == len(scene["boxes"]) and len(out["points"]) == in_roi
+    assert any(len(rotate_scene(scene, 0.6, roi)["points"])
+               < int((np.abs(scene["points"][:, :2]) <= roi).all(axis=1).sum()) for scene in scenes)
+    with pytest.raises(ValueError, match="quarter_share"):
+        SceneAugment(dataset.world.roi_half, quarter_share=1.5)
+
+
 def test_outputs_pass_the_schema_validation_with_the_same_dtypes(dataset, scenes, roi) -> None:
     aug = SceneAugment.for_world(dataset.world)
     for i, scene in enumerate(scenes):

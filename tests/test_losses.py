@@ -6,7 +6,7 @@ import pytest
 import torch
 from shapely.geometry import Polygon
 
-from minidetra.config import Config, LidarEncoderConfig, ModelConfig
+from minidetra.config import Config, LidarEncoderConfig, ModelConfig, get_config
 from minidetra.geometry import box_corners, encode_box_params, pixel_centres
 from minidetra.losses import (HungarianMatcher, detection_loss, focal_cost, forecasting_loss, heatmap_targets,
                               init_loss, laplace_nll, sigmoid_focal_loss, total_loss, winner_modes)
@@ -107,6 +107,28 @@ def test_init_loss_by_hand():
     params[0, :, 1, 5] = encode_box_params(boxes[0, 1], centres[1, 5])
     perfect = init_loss({"heatmap": heatmap, "box_params": params}, batch, cfg)
     assert perfect["iou"].item() < 1e-9
+
+
+def test_init_loss_l1_term_tells_the_parametrisations_of_one_rectangle_apart():
+    """(l, w, theta), (w, l, theta + pi/2) and (l, w, theta + pi) are one rectangle: the IoU loss is 0 for all
+    three, while the L1 term (weight init_l1) is 0 only for the ground truth's own parametrisation, and equals the
+    L1 distance of (x, y, l, w, sin, cos) computed by hand for the others. The paper's L_init has no such term."""
+    gt = torch.tensor([[[-7.0, -7.0, 4.0, 2.0, 0.3]]], dtype=torch.float64)
+    batch = {"boxes": gt, "boxes_valid": torch.ones(1, 1, dtype=torch.bool)}
+    heatmap, params, centres = square_header()
+    swapped = torch.tensor([-7.0, -7.0, 2.0, 4.0, 0.3 + math.pi / 2], dtype=torch.float64)
+    flipped = torch.tensor([-7.0, -7.0, 4.0, 2.0, 0.3 - math.pi], dtype=torch.float64)
+    cfg = config(init_l1=0.5)
+    for box, by_hand in ((gt[0, 0], 0.0),
+                         (swapped, 2 + 2 + abs(math.sin(0.3) - math.cos(0.3)) + abs(math.cos(0.3) + math.sin(0.3))),
+                         (flipped, 2 * abs(math.sin(0.3)) + 2 * abs(math.cos(0.3)))):
+        params[0, :, 0, 0] = encode_box_params(box, centres[0, 0])
+        out = init_loss({"heatmap": heatmap, "box_params": params}, batch, cfg)
+        assert out["iou"].item() < 1e-9                                   # the same rectangle
+        torch.testing.assert_close(out["l1"], torch.tensor(by_hand, dtype=torch.float64))
+        torch.testing.assert_close(out["loss"], out["cls"] + out["iou"] + 0.5 * out["l1"])
+    assert config().loss.init_l1 == 0.0 and get_config("paper").loss.init_l1 == 0.0   # the paper's L_init
+    assert get_config("tiny").loss.init_l1 > 0
 
 
 def test_init_loss_without_objects_has_a_gradient():

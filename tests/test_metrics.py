@@ -435,3 +435,24 @@ def test_bad_inputs_raise_clear_errors():
         detection_ap([{k: v for k, v in pred.items() if k != "traj"}], [tgt], 0.5)
     with pytest.raises(ValueError, match="prediction scenes"):
         detection_ap([pred, pred], [tgt], 0.5)
+
+
+def test_box_fit_errors_see_the_parametrisation_that_iou_cannot():
+    """Hand-made scene: one car predicted exactly, one as its (w, l, theta + pi/2) copy, one as its theta + pi copy,
+    and one found only by a prediction below min_score. IoU is 1 for the three fits, and only the heading / size
+    errors tell them apart (by hand)."""
+    from minidetra.metrics.boxes import box_fit_errors
+
+    gt = np.array([[0.0, 0.0, 4.0, 2.0, 0.3], [10.0, 0.0, 4.5, 1.8, -1.2], [0.0, 10.0, 4.0, 2.0, 2.9],
+                   [-15.0, -15.0, 4.0, 2.0, 0.0]])
+    pred = {"boxes": np.array([[0.0, 0.0, 4.0, 2.0, 0.3], [10.0, 0.0, 1.8, 4.5, -1.2 + np.pi / 2],
+                               [0.0, 10.0, 4.0, 2.0, 2.9 - np.pi], [-15.0, -15.0, 4.0, 2.0, 0.0]]),
+            "scores": np.array([0.9, 0.8, 0.7, 0.1])}
+    out = box_fit_errors([pred], [{"boxes": gt}], min_score=0.5)
+    np.testing.assert_allclose(out["iou"], [1.0, 1.0, 1.0], atol=1e-9)
+    np.testing.assert_allclose(out["heading_error"], [0.0, np.pi / 2, np.pi], atol=1e-9)
+    np.testing.assert_allclose(out["length_error"], [0.0, -2.7, 0.0], atol=1e-12)
+    np.testing.assert_allclose(out["width_error"], [0.0, 2.7, 0.0], atol=1e-12)
+    everything = box_fit_errors([pred], [{"boxes": gt}])           # min_score 0: the fourth car is found too
+    np.testing.assert_allclose(everything["heading_error"], [0.0, np.pi / 2, np.pi, 0.0], atol=1e-9)
+    assert len(box_fit_errors([{"boxes": np.zeros((0, 5)), "scores": np.zeros(0)}], [{"boxes": gt}])["iou"]) == 0

@@ -2,6 +2,7 @@
 table (issue 6). Everything here reads `checkpoints/tiny/` and `results/` of the repository."""
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from minidetra.ablations import DEFAULT_VARIANTS, TABLE_KEYS, VARIANTS, variant_config  # noqa: E402
 from minidetra.baselines import (VelocityConfig, cascade_prediction, constant_velocity_traj,  # noqa: E402
                                  trail_speed)
-from minidetra.config import get_config  # noqa: E402
+from minidetra.config import get_config, to_dict  # noqa: E402
 from minidetra.errors import UsageError  # noqa: E402
 from minidetra.explore import ALL_MODES, explore, select_prediction  # noqa: E402
 
@@ -169,7 +170,7 @@ def _replay(cfg, manifest: dict, folder: Path, steps: int) -> dict[int, dict]:
     optimizer = build_optimizer(model, tc)
     scheduler = cosine_schedule(optimizer, tc.steps)
     lane_graph = LaneGraphTransform(cfg.model.map)
-    augment = SceneAugment.for_world(WorldConfig(), rotate=tc.augment_rotate, reflect=tc.augment_reflect)
+    augment = SceneAugment.for_training(WorldConfig(), tc)
     cache: dict[int, dict] = {}
     replayed = {}
     for step in range(steps):
@@ -517,9 +518,19 @@ def test_long_ablation_state_is_what_its_command_collects():
     missing = [tuple(m.rsplit(" seed ", 1)) for m in results["missing"]]
     assert sorted(finished + [(n, int(s)) for n, s in missing]) == sorted(work)
     assert finished == [job for job in work if job in finished]                   # the command's order
+    # The table was trained before L_init got its L1 term (LossConfig.init_l1, minidetra/losses/init_loss.py) and
+    # before the quarter turns of the augmentation (TrainConfig.augment_quarter): its rows are the jobs of the tiny
+    # preset of then, and so not jobs of today's preset (notebook 11 says so).
+    tiny = get_config("tiny")
+    before = dataclasses.replace(tiny, loss=dataclasses.replace(tiny.loss, init_l1=0.0),
+                                 train=dataclasses.replace(tiny.train, augment_quarter=0.0))
+    assert tiny.loss.init_l1 > 0 and tiny.train.augment_quarter > 0
     for row in results["variants"]:
         job = (row["name"], results["steps"], "unused", results["data"], results["val_data"], 2, False,
                row["seed"], results["split"])
-        assert same_job(row["job"], job_key(job)), row["name"]
+        then = {**job_key(job), "config": to_dict(variant_config(row["name"], results["steps"], base=before,
+                                                                 seed=row["seed"]))}
+        assert same_job(row["job"], then), row["name"]
+        assert not same_job(row["job"], job_key(job)), row["name"]
     assert json.loads(json.dumps(summarize(results["variants"]))) == results["summary"]
     assert (ROOT / "results" / "ablations_1500.md").read_text() == format_markdown(results)

@@ -160,7 +160,7 @@ def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path |
     optimizer = build_optimizer(model, tc)
     scheduler = cosine_schedule(optimizer, tc.steps)
     dataset = SceneDataset(data, "train")
-    augment = SceneAugment.for_world(dataset.world, rotate=tc.augment_rotate, reflect=tc.augment_reflect)
+    augment = SceneAugment.for_training(dataset.world, tc)
     scenes = SceneCache(dataset, LaneGraphTransform(cfg.model.map), augment=augment, seed=tc.seed)
     for s in range(steps + 1):                                 # load every scene once, untimed
         for i in batch_indices(s, len(scenes), tc.batch_size, tc.seed):

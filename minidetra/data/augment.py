@@ -41,7 +41,13 @@ neighbour, so `lane_left` / `lane_right` and the two columns of `lane_boundary` 
 symmetric about the x axis, so nothing is cropped.
 
 `SceneAugment` draws a rotation angle ~ U[-pi, pi) and a reflection with p = 0.5 from a numpy Generator seeded
-with the caller's seed (e.g. (train seed, step, position in batch)): same scene + same seed -> same output.
+with the caller's seed (e.g. (train seed, step, position in batch)): same scene + same seed -> same output. With
+`quarter_share` q > 0, a share q of the scenes is turned by a quarter-turn multiple (0, pi/2, pi or -pi/2, each as
+likely) instead: those turns map the square RoI and the BEV grid onto themselves, so nothing is cropped, and the
+model also sees what an unturned scene looks like on its grid -- roads and cars aligned with the grid's axes, and the
+unlabelled cars beyond the RoI's border that a crop would remove. (With uniform angles alone the tiny checkpoint
+placed boxes best on diagonal cars and worst on the evaluation split as it is: `evaluate --rotate 45` against
+`--rotate 0`.)
 Augment BEFORE building the lane graph (`augmented(scene, seed, augment, LaneGraphTransform(cfg))`).
 
 Differences from the paper: DeTra's method (§3) does not describe this augmentation; it is added for the toy
@@ -56,7 +62,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from minidetra.angles import wrap_angle
-from minidetra.config import WorldConfig
+from minidetra.config import TrainConfig, WorldConfig
 from minidetra.data.schema import SCENE_ARRAYS, float32_angles
 
 POINT_MARGIN = 0.15   # m; a point this close to a box counts as on it (LiDAR range noise std is 0.02 m)
@@ -194,16 +200,32 @@ class SceneAugment:
     rotate: bool = True               # draw angle ~ U[-pi, pi)
     reflect: bool = True              # mirror y -> -y with probability 0.5
     sweep_dt: float = WorldConfig.sweep_dt   # seconds between LiDAR sweeps (matches points to history poses)
+    quarter_share: float = 0.0        # share of the rotated scenes turned by 0, pi/2, pi or -pi/2 instead
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.quarter_share <= 1.0:
+            raise ValueError(f"SceneAugment: quarter_share must lie in [0, 1], got {self.quarter_share}")
 
     @classmethod
-    def for_world(cls, world: WorldConfig, rotate: bool = True, reflect: bool = True) -> "SceneAugment":
+    def for_world(cls, world: WorldConfig, rotate: bool = True, reflect: bool = True,
+                  quarter_share: float = 0.0) -> "SceneAugment":
         """The augmentation for data generated with `world` (e.g. `SceneDataset.world`)."""
-        return cls(roi_half=world.roi_half, rotate=rotate, reflect=reflect, sweep_dt=world.sweep_dt)
+        return cls(roi_half=world.roi_half, rotate=rotate, reflect=reflect, sweep_dt=world.sweep_dt,
+                   quarter_share=quarter_share)
+
+    @classmethod
+    def for_training(cls, world: WorldConfig, train: TrainConfig) -> "SceneAugment":
+        """The augmentation a `TrainConfig` asks for (augment_rotate, augment_reflect, augment_quarter)."""
+        return cls.for_world(world, rotate=train.augment_rotate, reflect=train.augment_reflect,
+                             quarter_share=train.augment_quarter)
 
     def draw(self, seed: int | Sequence[int]) -> tuple[float, bool]:
-        """(angle in rad, mirror?) for `seed`. Both are always drawn, so the angle does not depend on `reflect`."""
+        """(angle in rad, mirror?) for `seed`. Both are always drawn, so the angle does not depend on `reflect`;
+        the quarter-turn choice is drawn after them, so quarter_share = 0 leaves both as they were."""
         rng = np.random.default_rng(seed)
         angle, mirror = float(rng.uniform(-math.pi, math.pi)), bool(rng.random() < 0.5)
+        if self.quarter_share > 0 and rng.random() < self.quarter_share:
+            angle = 0.5 * math.pi * int(rng.integers(-1, 3))                  # -pi/2, 0, pi/2, pi: exact multiples
         return (angle if self.rotate else 0.0), (mirror and self.reflect)
 
     def __call__(self, scene: dict, seed: int | Sequence[int]) -> dict:

@@ -7,11 +7,23 @@ The header predicts, on a BEV grid of h x w pixels, a score heatmap and 6 box pa
   0 elsewhere, summed over pixels and divided by the number of positive pixels (at least 1).
 * Boxes: IoU loss 1 - IoU(decoded box, ground-truth box) at each object's centre pixel, averaged over objects.
 
-L_init = focal + IoU loss. Objects whose centre falls outside the grid are ignored.
+* Box parameters (only where `LossConfig.init_l1` > 0): the L1 distance between the decoded and the
+  ground-truth box in the representation of L_det (x, y, l, w, sin theta, cos theta; `box_l1_params`), summed
+  over the 6 numbers and averaged over objects.
 
-Differences from the paper: when two objects share a pixel, each still supervises that pixel's box with its
-own box (the paper does not say). The IoU loss is blind to a heading flip (theta vs theta + pi, the same
-rectangle), as in the paper; the refinement blocks' L1 term on (sin, cos) fixes the direction.
+L_init = focal + IoU loss + init_l1 * L1. Objects whose centre falls outside the grid are ignored.
+
+Why the L1 term (not in the paper, whose L_init is focal + IoU: `paper` has init_l1 = 0). The IoU loss only sees
+the rectangle, and one rectangle has four parametrisations: (l, w, theta), (l, w, theta + pi), and
+(w, l, theta +- pi/2). Trained on rotated scenes with the IoU loss alone, the first tiny checkpoint's header
+settled on one of them per direction: right for cars along the ego's x axis, (w, l, theta - pi/2) for cars along
+y (median heading error 80 degrees, length and width swapped; measured by rotating the evaluation split by 90
+degrees). Every block anchors its waypoints and pose encodings on that heading, and the blocks' own L1 term
+(weight beta = 0.01) never turned it. The L1 term picks the one parametrisation whose theta is the heading of the
+car (front included) and whose l is its length.
+
+Differences from the paper: the L1 term above (tiny: init_l1 > 0); when two objects share a pixel, each still
+supervises that pixel's box with its own box (the paper does not say).
 """
 from __future__ import annotations
 
@@ -21,6 +33,7 @@ from torch import Tensor
 from minidetra.config import Config
 from minidetra.geometry import decode_box_vector, pixel_centres, points_to_pixels, rotated_iou
 from minidetra.losses.focal import sigmoid_focal_loss
+from minidetra.losses.matcher import box_l1_params
 
 
 def heatmap_targets(gt_boxes: Tensor, gt_valid: Tensor, h: int, w: int,
@@ -45,7 +58,8 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
     header_outputs: {"heatmap": (B, 1, h, w) logits, "box_params": (B, 6, h, w)}; the grid covers
     [-R, R]^2 with R = cfg.model.lidar.roi_half, rows along y, columns along x (docs/design.md).
     batch: "boxes" (B, M, 5), "boxes_valid" (B, M).
-    Returns {"cls": focal term, "iou": IoU term, "loss": their sum, "num_pos": positive pixels}, all scalars.
+    Returns {"cls": focal term, "iou": IoU term, "l1": L1 term (unweighted), "loss": cls + iou + init_l1 * l1,
+    "num_pos": positive pixels}, all scalars.
     """
     heatmap, params = header_outputs["heatmap"], header_outputs["box_params"]
     if heatmap.ndim != 4 or heatmap.shape[1] != 1:
@@ -63,11 +77,14 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
     # 2) boxes: decode the parameters at each object's centre pixel and compare with its box
     b_idx, m_idx = used.nonzero(as_tuple=True)                              # (K,) each
     if len(b_idx) == 0:
-        iou_loss = 0.0 * params.sum()
+        iou_loss = l1 = 0.0 * params.sum()
     else:
         r, c = row[b_idx, m_idx], col[b_idx, m_idx]                         # (K,) each
         pixel_params = params[b_idx, :, r, c]                               # (K, 6)
         centres = pixel_centres(h, w, roi_half, device=params.device, dtype=params.dtype)[r, c]   # (K, 2)
-        pred = decode_box_vector(pixel_params, centres)                     # (K, 5)
-        iou_loss = (1.0 - rotated_iou(pred, gt_boxes[b_idx, m_idx])).mean()
-    return {"cls": cls, "iou": iou_loss, "loss": cls + iou_loss, "num_pos": num_pos.detach()}
+        pred, gt = decode_box_vector(pixel_params, centres), gt_boxes[b_idx, m_idx]   # (K, 5) each
+        iou_loss = (1.0 - rotated_iou(pred, gt)).mean()
+        # 3) which of the rectangle's parametrisations: L1 in L_det's box representation (module docstring)
+        l1 = (box_l1_params(pred) - box_l1_params(gt)).abs().sum(-1).mean()
+    loss = cls + iou_loss + cfg.loss.init_l1 * l1
+    return {"cls": cls, "iou": iou_loss, "l1": l1, "loss": loss, "num_pos": num_pos.detach()}

@@ -31,6 +31,8 @@ unaffected because their own key is real anyway.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -100,12 +102,31 @@ class MultiHeadAttention(nn.Module):
         if valid is not None:
             any_valid = valid.any(dim=-1, keepdim=True)                             # (..., Lq, 1)
             valid = (valid | ~any_valid).unsqueeze(-3)                              # (..., 1, Lq, Lk)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=valid,
-                                             dropout_p=self.dropout if self.training else 0.0)
+        out = _attention(q, k, v, valid, self.dropout if self.training else 0.0)   # (..., h, Lq, dh)
         out = self.out_proj(out.transpose(-2, -3).flatten(-2))                      # (..., Lq, d)
         if any_valid is not None:
             out = out * any_valid.to(out.dtype)
         return out
+
+
+def _attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, valid: torch.Tensor | None,
+               dropout: float) -> torch.Tensor:
+    """`F.scaled_dot_product_attention` on (..., h, L, dh) tensors with any number of batch axes.
+
+    The batch axes are folded into one first: PyTorch's fused CPU kernel (flash attention) only takes 4-D
+    inputs, and on anything else it falls back to the unfused "math" path, which materialises the score tensor
+    and is about 2x slower for the factorized attentions here (notebook 05 times both). Same result up to float
+    rounding (tests/test_attention.py compares it with the unfolded call).
+    """
+    batch = q.shape[:-3]
+    if len(batch) == 1:
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=valid, dropout_p=dropout)
+    n = math.prod(batch)
+    fold = lambda x: x.reshape(n, *x.shape[-3:])                                    # noqa: E731
+    mask = None if valid is None else fold(valid.expand(*batch, *valid.shape[-3:]))  # (prod(batch), 1|h, Lq, Lk)
+    out = F.scaled_dot_product_attention(fold(q), fold(k.expand(*batch, *k.shape[-3:])),
+                                         fold(v.expand(*batch, *v.shape[-3:])), attn_mask=mask, dropout_p=dropout)
+    return out.reshape(*batch, *out.shape[-3:])                                     # (..., h, Lq, dh)
 
 
 class AttentionResidual(nn.Module):
