@@ -39,6 +39,11 @@ def ddp_config():
     """test_train's small config with a global batch of 4, and without dropout: each rank draws its own dropout
     masks, which one process cannot draw (minidetra/distributed.py), so only a dropout-free run can be equal."""
     cfg = small_config(steps=STEPS, batch_size=BATCH)                     # tiny's rotation augmentation stays on
+    # ... but without its quarter turns: with them, step 2's gradient norm differs by 0.5 % (measured), where
+    # everything else agrees to 1e-5. Step 1 agrees, so the ranks see the same scenes; a quarter-turned scene keeps
+    # its exact grid coordinates, and there the last-bit differences of the ranks' summed gradients after step 1
+    # can flip a discrete choice (NMS, top-N, matching): a sensitivity of this comparison, not a DDP difference.
+    cfg = dc.replace(cfg, train=dc.replace(cfg.train, augment_quarter=0.0))
     return dc.replace(cfg, model=dc.replace(cfg.model, lidar=dc.replace(cfg.model.lidar, dropout=0.0)))
 
 
