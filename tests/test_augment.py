@@ -278,9 +278,8 @@ def test_quarter_turns_keep_the_whole_scene_and_leave_the_other_draws_alone(data
     assert 0.4 < len(quarter) / len(draws) < 0.6
     assert {round(a / (np.pi / 2)) for a, _ in quarter} == {-1, 0, 1, 2}
     assert all(a / (np.pi / 2) == round(a / (np.pi / 2)) for a, _ in quarter)     # exact multiples
-    assert all(abs(SceneAugment.for_world(dataset.world, quarter_share=1.0).draw(s)[0] % (np.pi / 2)) < 1e-12
-               or abs(SceneAugment.for_world(dataset.world, quarter_share=1.0).draw(s)[0] % (np.pi / 2) - np.pi / 2)
-               < 1e-12 for s in range(50))
+    always = SceneAugment.for_world(dataset.world, quarter_share=1.0)
+    assert all((always.draw(s)[0] / (np.pi / 2)).is_integer() for s in range(50))  # share 1: every draw a turn
     roi = dataset.world.roi_half
     for scene in scenes:
         in_roi = int((np.abs(scene["points"][:, :2]) <= roi).all(axis=1).sum())   # the grid's points

@@ -19,8 +19,9 @@ the rectangle, and one rectangle has four parametrisations: (l, w, theta), (l, w
 settled on one of them per direction: right for cars along the ego's x axis, (w, l, theta - pi/2) for cars along
 y (median heading error 80 degrees, length and width swapped; measured by rotating the evaluation split by 90
 degrees). Every block anchors its waypoints and pose encodings on that heading, and the blocks' own L1 term
-(weight beta = 0.01) never turned it. The L1 term picks the one parametrisation whose theta is the heading of the
-car (front included) and whose l is its length.
+(weight beta = 0.01) never turned it. The L1 term is zero only for the parametrisation whose theta is the heading of
+the car (front included) and whose l is its length. (Front and back remain the weakest part of the trained
+header's boxes: checkpoints/tiny/README.md, "Front and back".)
 
 Differences from the paper: the L1 term above (tiny: init_l1 > 0); when two objects share a pixel, each still
 supervises that pixel's box with its own box (the paper does not say).
