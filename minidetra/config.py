@@ -115,6 +115,10 @@ class ModelConfig:
     header_tower_layers: int = 4      # conv layers in each header tower
     nms_iou: float = 0.1
     pre_nms_topk: int = 1000          # header pixels per scene that enter NMS (the paper does not say)
+    # a header branch that says which end of each box is the front (not in the paper; model/header.py). Off in
+    # every preset: measured on tiny it faced the moving cars right but placed the boxes worse
+    # (results/direction_head/README.md)
+    direction_head: bool = False
     # attention order inside a block; letters: L LiDAR, M map, T time, F mode, O object
     attention_order: str = "LMTFO"
     # ablation switches (paper Table 4 and supplementary tables)
@@ -158,6 +162,9 @@ class LossConfig:
     # weight of an L1 term on the header's boxes in L_init (not in the paper: 0 is its L_init = focal + IoU). The
     # IoU loss cannot tell (l, w, theta) from (w, l, theta + pi/2); see minidetra/losses/init_loss.py.
     init_l1: float = 0.0
+    # weight of the L1 term on the direction branch of the header (only when ModelConfig.direction_head; not in
+    # the paper): minidetra/losses/init_loss.py
+    init_direction: float = 1.0
     # Hungarian matching cost weights (the paper does not give them): focal class cost + L1 + (-gIoU).
     # L1 is in metres on (x, y, l, w) plus sin/cos of theta, so 0.2 makes a 5 m offset cost about as much
     # as the whole range of the gIoU term.

@@ -75,7 +75,7 @@ def test_every_parameter_is_wired(scenes):
     cfg = small_config()
     model = DeTra(cfg.model)
     out = model(collate_scenes(scenes[:2]))
-    loss = out["header"]["heatmap"].sum() + out["header"]["box_params"].sum()
+    loss = sum(v.sum() for v in out["header"].values())          # heatmap, box_params and (tiny) direction
     for blk in out["blocks"][1:]:
         loss = loss + sum(v.sum() for v in blk.values())
     loss.backward()

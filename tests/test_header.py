@@ -1,4 +1,5 @@
 """Initial pose header: decoding, rotated NMS against a shapely brute force, top-N, filling, grid init."""
+import dataclasses
 import math
 
 import numpy as np
@@ -6,10 +7,10 @@ import pytest
 import torch
 from shapely.geometry import Polygon
 
-from minidetra.config import tiny
+from minidetra.config import paper, tiny
 from minidetra.geometry import encode_box_params, pixel_centres
-from minidetra.model.header import (GRID_BOX_SIZE, InitialPoseHeader, decode_boxes, grid_proposals,
-                                    select_proposals)
+from minidetra.model.header import (GRID_BOX_SIZE, InitialPoseHeader, decode_boxes, face_direction,
+                                    grid_proposals, select_proposals)
 
 R = 8.0   # RoI half-size of the small hand-made grids below (metres)
 
@@ -152,3 +153,35 @@ def test_bad_input():
     header = InitialPoseHeader(tiny().model)
     with pytest.raises(ValueError, match="3 LiDAR maps"):
         header([torch.zeros(1, 64, 4, 4)])
+
+
+def test_direction_branch_turns_the_boxes_that_point_against_it():
+    """face_direction negates (sin, cos) exactly where d . (cos, sin) < 0, so the decoded heading gains pi there and
+    nothing else changes; the header with the branch returns d and boxes that agree with it."""
+    gen = torch.Generator().manual_seed(0)
+    params = torch.randn(2, 6, 5, 4, generator=gen, dtype=torch.float64)
+    direction = torch.randn(2, 2, 5, 4, generator=gen, dtype=torch.float64)
+    turned = face_direction(params, direction)
+    before, after = decode_boxes(params, 10.0), decode_boxes(turned, 10.0)      # (2, 5, 4, 5)
+    torch.testing.assert_close(after[..., :4], before[..., :4])
+    against = (direction[:, 0] * params[:, 5] + direction[:, 1] * params[:, 4]) < 0   # by hand, per pixel
+    assert 0 < against.sum() < against.numel()
+    step = torch.remainder(after[..., 4] - before[..., 4], 2 * math.pi)
+    torch.testing.assert_close(step[against], torch.full_like(step[against], math.pi))
+    torch.testing.assert_close(after[..., 4][~against], before[..., 4][~against])
+    # every turned box now faces d: d . (cos theta, sin theta) >= 0 at every pixel
+    theta = after[..., 4]
+    assert ((direction[:, 0] * torch.cos(theta) + direction[:, 1] * torch.sin(theta)) >= -1e-12).all()
+    # the model: tiny with the branch switched on (no preset has it: results/direction_head/README.md)
+    assert not tiny().model.direction_head and not paper().model.direction_head
+    cfg = dataclasses.replace(tiny().model, direction_head=True)
+    header = InitialPoseHeader(cfg)
+    c = cfg.lidar.channels
+    out = header([torch.randn(2, c, 12, 10), torch.randn(2, c, 6, 5), torch.randn(2, c, 3, 3)])
+    assert out["direction"].shape == (2, 2, 12, 10)
+    d, bp = out["direction"], out["box_params"]
+    assert ((d[:, 0] * bp[:, 5] + d[:, 1] * bp[:, 4]) >= 0).all()
+    (bp.sum() + d.sum()).backward()                                              # both branches learn
+    assert header.box_out.weight.grad is not None and header.direction_out.weight.grad is not None
+    assert "direction" not in InitialPoseHeader(tiny().model)([torch.randn(1, c, 8, 8), torch.randn(1, c, 4, 4),
+                                                                torch.randn(1, c, 2, 2)])

@@ -131,6 +131,62 @@ def test_init_loss_l1_term_tells_the_parametrisations_of_one_rectangle_apart():
     assert get_config("tiny").loss.init_l1 > 0
 
 
+def test_init_loss_direction_term_by_hand():
+    """With the direction branch the box terms do not see the front (a box turned by pi costs nothing more than the
+    ground truth), and the direction term is the L1 distance of d from (cos theta, sin theta), by hand."""
+    gt = torch.tensor([[[-7.0, -7.0, 4.0, 2.0, 0.3]]], dtype=torch.float64)
+    batch = {"boxes": gt, "boxes_valid": torch.ones(1, 1, dtype=torch.bool)}
+    heatmap, params, centres = square_header()
+    direction = torch.zeros(1, 2, 8, 8, dtype=torch.float64)
+    direction[0, :, 0, 0] = torch.tensor([0.5, -0.25], dtype=torch.float64)
+    cfg = config(init_l1=0.5, init_direction=2.0)
+    by_hand_dir = abs(0.5 - math.cos(0.3)) + abs(-0.25 - math.sin(0.3))
+    swapped = torch.tensor([-7.0, -7.0, 2.0, 4.0, 0.3 + math.pi / 2], dtype=torch.float64)
+    for box, by_hand_l1 in ((gt[0, 0], 0.0), (gt[0, 0] - torch.tensor([0, 0, 0, 0, math.pi], dtype=torch.float64), 0.0),
+                            (swapped, 2 + 2 + abs(math.sin(0.3) - math.cos(0.3)) + abs(math.cos(0.3) + math.sin(0.3)))):
+        params[0, :, 0, 0] = encode_box_params(box, centres[0, 0])
+        out = init_loss({"heatmap": heatmap, "box_params": params, "direction": direction}, batch, cfg)
+        torch.testing.assert_close(out["l1"], torch.tensor(by_hand_l1, dtype=torch.float64))
+        torch.testing.assert_close(out["dir"], torch.tensor(by_hand_dir, dtype=torch.float64))
+        torch.testing.assert_close(out["loss"], out["cls"] + out["iou"] + 0.5 * out["l1"] + 2.0 * out["dir"])
+    without = init_loss({"heatmap": heatmap, "box_params": params}, batch, cfg)
+    assert without["dir"].item() == 0.0
+    with pytest.raises(ValueError, match="direction must be"):
+        init_loss({"heatmap": heatmap, "box_params": params, "direction": direction[:, :1]}, batch, cfg)
+
+
+def test_no_box_term_turns_a_backward_box_but_the_direction_branch_does():
+    """One pixel, one car, Adam from a box pointing backwards (theta_gt + pi, a little off). With the IoU and L1
+    terms alone the box never turns round: turning means passing theta_gt + pi/2, where the IoU loss is worst. With
+    the direction branch (d learns the heading; the header turns the box where d points against it) it does."""
+    from minidetra.model.header import decode_boxes, face_direction
+
+    gt = torch.tensor([[[1.0, -2.0, 4.5, 1.9, 0.3]]], dtype=torch.float64)
+    batch = {"boxes": gt, "boxes_valid": torch.ones(1, 1, dtype=torch.bool)}
+    heatmap, params, centres = square_header(h=1, w=1)
+    params[0, :, 0, 0] = encode_box_params(gt[0, 0] + torch.tensor([0.3, 0.2, 0.5, 0.3, math.pi + 0.2],
+                                                                   dtype=torch.float64), centres[0, 0])
+    cfg = config(init_l1=0.2, init_direction=1.0)
+    errors = {}
+    for branch in (False, True):
+        p = params.clone().requires_grad_(True)
+        d = torch.tensor([[[[-0.9]], [[-0.2]]]], dtype=torch.float64, requires_grad=True)   # points backwards too
+        opt = torch.optim.Adam([p, d] if branch else [p], lr=0.01)
+        for _ in range(400):
+            header = {"heatmap": heatmap, "box_params": face_direction(p, d) if branch else p}
+            if branch:
+                header["direction"] = d
+            loss = init_loss(header, batch, cfg)["loss"]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            theta = decode_boxes(face_direction(p, d) if branch else p, R)[0, 0, 0, 4]
+        errors[branch] = abs(math.remainder(float(theta) - 0.3, 2 * math.pi))
+    assert errors[False] > math.radians(150)          # stuck pointing backwards
+    assert errors[True] < math.radians(5)             # turned round
+
+
 def test_init_loss_without_objects_has_a_gradient():
     heatmap = torch.zeros(2, 1, 4, 4, requires_grad=True)
     params = torch.zeros(2, 6, 4, 4, requires_grad=True)

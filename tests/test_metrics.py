@@ -456,3 +456,12 @@ def test_box_fit_errors_see_the_parametrisation_that_iou_cannot():
     everything = box_fit_errors([pred], [{"boxes": gt}])           # min_score 0: the fourth car is found too
     np.testing.assert_allclose(everything["heading_error"], [0.0, np.pi / 2, np.pi, 0.0], atol=1e-9)
     assert len(box_fit_errors([{"boxes": np.zeros((0, 5)), "scores": np.zeros(0)}], [{"boxes": gt}])["iou"]) == 0
+    assert np.isnan(out["displacement"]).all()                      # no futures given
+    # how far each car goes: to its last valid future position (car 0: 3 m along x then unknown; car 1: never known)
+    futures = np.zeros((4, 3, 3))
+    futures[0, :, :2] = [[1.0, 0.0], [3.0, 0.0], [99.0, 99.0]]
+    futures[2, :, :2] = [[0.0, 10.0], [0.0, 10.0], [6.0, 18.0]]
+    futures[3, :, :2] = -15.0
+    valid = np.array([[True, True, False], [False, False, False], [True, True, True], [True, True, True]])
+    moved = box_fit_errors([pred], [{"boxes": gt, "futures": futures, "future_valid": valid}])["displacement"]
+    np.testing.assert_allclose(moved, [3.0, np.nan, 10.0, 0.0], atol=1e-12)

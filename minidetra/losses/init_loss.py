@@ -11,7 +11,14 @@ The header predicts, on a BEV grid of h x w pixels, a score heatmap and 6 box pa
   ground-truth box in the representation of L_det (x, y, l, w, sin theta, cos theta; `box_l1_params`), summed
   over the 6 numbers and averaged over objects.
 
-L_init = focal + IoU loss + init_l1 * L1. Objects whose centre falls outside the grid are ignored.
+* Direction (only with the header's direction branch, `ModelConfig.direction_head`): the L1 distance between the
+  branch's vector d at the centre pixel and the heading (cos theta, sin theta), summed over the 2 numbers and
+  averaged over objects. The branch alone decides which end of a box is the front (`minidetra.model.header`), so
+  the L1 term above then compares theta with whichever of theta_gt and theta_gt + pi is nearer: the box's own
+  parameters are asked for the right axis and size, never to turn round.
+
+L_init = focal + IoU loss + init_l1 * L1 + init_direction * direction. Objects whose centre falls outside the grid
+are ignored.
 
 Why the L1 term (not in the paper, whose L_init is focal + IoU: `paper` has init_l1 = 0). The IoU loss only sees
 the rectangle, and one rectangle has four parametrisations: (l, w, theta), (l, w, theta + pi), and
@@ -23,10 +30,19 @@ degrees). Every block anchors its waypoints and pose encodings on that heading, 
 the car (front included) and whose l is its length. (Front and back remain the weakest part of the trained
 header's boxes: checkpoints/tiny/README.md, "Front and back".)
 
-Differences from the paper: the L1 term above (tiny: init_l1 > 0); when two objects share a pixel, each still
+Why the direction term. No term on (sin theta, cos theta) can turn a box that points backwards: the IoU loss is
+the same for theta and theta + pi and worst in between, at theta + pi/2, so gradient descent from the wrong end
+stays there (`tests/test_losses.py` shows it on one pixel). The tiny header trained with the L1 term alone pointed
+half of the cars that move faster than 5 m/s backwards, although its 5 sweeps show where they go. The direction
+vector d is not seen by the IoU loss, so it has no such barrier.
+
+Differences from the paper: the L1 and direction terms above (tiny: init_l1 > 0; no preset has the direction
+branch); when two objects share a pixel, each still
 supervises that pixel's box with its own box (the paper does not say).
 """
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -56,11 +72,13 @@ def heatmap_targets(gt_boxes: Tensor, gt_valid: Tensor, h: int, w: int,
 def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> dict[str, Tensor]:
     """L_init of the initial pose header.
 
-    header_outputs: {"heatmap": (B, 1, h, w) logits, "box_params": (B, 6, h, w)}; the grid covers
+    header_outputs: {"heatmap": (B, 1, h, w) logits, "box_params": (B, 6, h, w)}, and "direction" (B, 2, h, w)
+    when the header has the direction branch; the grid covers
     [-R, R]^2 with R = cfg.model.lidar.roi_half, rows along y, columns along x (docs/design.md).
     batch: "boxes" (B, M, 5), "boxes_valid" (B, M).
-    Returns {"cls": focal term, "iou": IoU term, "l1": L1 term (unweighted), "loss": cls + iou + init_l1 * l1,
-    "num_pos": positive pixels}, all scalars.
+    Returns {"cls": focal term, "iou": IoU term, "l1": L1 term (unweighted), "dir": direction term (unweighted; 0
+    without the branch), "loss": cls + iou + init_l1 * l1 + init_direction * dir, "num_pos": positive pixels}, all
+    scalars.
     """
     heatmap, params = header_outputs["heatmap"], header_outputs["box_params"]
     if heatmap.ndim != 4 or heatmap.shape[1] != 1:
@@ -68,6 +86,9 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
     B, _, h, w = heatmap.shape
     if params.shape != (B, 6, h, w):
         raise ValueError(f"box_params must be (B, 6, h, w) = {(B, 6, h, w)}, got {tuple(params.shape)}")
+    direction = header_outputs.get("direction")
+    if direction is not None and direction.shape != (B, 2, h, w):
+        raise ValueError(f"direction must be (B, 2, h, w) = {(B, 2, h, w)}, got {tuple(direction.shape)}")
     roi_half = cfg.model.lidar.roi_half
     gt_boxes, gt_valid = batch["boxes"].to(heatmap.dtype), batch["boxes_valid"]
     # 1) heatmap: focal loss against the centre-pixel target, normalised by the number of positives
@@ -79,6 +100,7 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
     b_idx, m_idx = used.nonzero(as_tuple=True)                              # (K,) each
     if len(b_idx) == 0:
         iou_loss = l1 = 0.0 * params.sum()
+        dir_loss = 0.0 * direction.sum() if direction is not None else torch.zeros((), device=params.device)
     else:
         r, c = row[b_idx, m_idx], col[b_idx, m_idx]                         # (K,) each
         pixel_params = params[b_idx, :, r, c]                               # (K, 6)
@@ -86,6 +108,22 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
         pred, gt = decode_box_vector(pixel_params, centres), gt_boxes[b_idx, m_idx]   # (K, 5) each
         iou_loss = (1.0 - rotated_iou(pred, gt)).mean()
         # 3) which of the rectangle's parametrisations: L1 in L_det's box representation (module docstring)
+        #    (with the direction branch, not which end: the nearer of theta_gt and theta_gt + pi)
+        if direction is not None:
+            gt = nearer_end(gt, pred[:, 4].detach())
         l1 = (box_l1_params(pred) - box_l1_params(gt)).abs().sum(-1).mean()
-    loss = cls + iou_loss + cfg.loss.init_l1 * l1
-    return {"cls": cls, "iou": iou_loss, "l1": l1, "loss": loss, "num_pos": num_pos.detach()}
+        # 4) the front: the direction vector against the heading (cos theta, sin theta) of the ground truth
+        if direction is None:
+            dir_loss = torch.zeros((), device=params.device)
+        else:
+            heading = gt_boxes[b_idx, m_idx, 4]
+            unit = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)    # (K, 2)
+            dir_loss = (direction[b_idx, :, r, c] - unit).abs().sum(-1).mean()
+    loss = cls + iou_loss + cfg.loss.init_l1 * l1 + cfg.loss.init_direction * dir_loss
+    return {"cls": cls, "iou": iou_loss, "l1": l1, "dir": dir_loss, "loss": loss, "num_pos": num_pos.detach()}
+
+
+def nearer_end(gt: Tensor, theta: Tensor) -> Tensor:
+    """gt (K, 5) with each heading turned by pi where that brings it nearer to theta (K,) (cos of the difference < 0)."""
+    back = torch.cos(theta - gt[:, 4]) < 0
+    return torch.cat([gt[:, :4], torch.where(back, gt[:, 4] + math.pi, gt[:, 4])[:, None]], dim=-1)

@@ -10,7 +10,9 @@ can score well on AP and still face its cars sideways. `box_fit_errors` measures
     length error = l_p - l_g, width error = w_p - w_g (metres).
 
 A swapped parametrisation shows as a heading error near pi/2 with length and width errors of opposite signs,
-a flipped one as a heading error near pi.
+a flipped one as a heading error near pi. "displacement" says how far each car goes (the distance from its box
+centre to its last known future position), so that moving and parked cars can be told apart: a parked cuboid
+shows no front, a moving one shows where it goes in its LiDAR sweeps.
 """
 from __future__ import annotations
 
@@ -22,8 +24,10 @@ from minidetra.metrics.inputs import scene_ious
 
 def box_fit_errors(predictions: list[dict], targets: list[dict], min_score: float = 0.0) -> dict[str, np.ndarray]:
     """Per ground-truth box of a split: {"iou", "heading_error" (rad, in [0, pi]), "length_error",
-    "width_error" (m)} of its best-overlapping prediction, as (K,) arrays over the K boxes that some prediction
-    overlaps. predictions[s]: "boxes" (N, 5), "scores" (N,); targets[s]: "boxes" (M, 5) (x, y, l, w, theta)."""
+    "width_error" (m)} of its best-overlapping prediction, and the box's own "displacement" (m; NaN without a
+    known future), as (K,) arrays over the K boxes that some prediction overlaps. predictions[s]: "boxes" (N, 5),
+    "scores" (N,); targets[s]: "boxes" (M, 5) (x, y, l, w, theta), optionally "futures" (M, Tf, 3) and
+    "future_valid" (M, Tf)."""
     if len(predictions) != len(targets):
         raise ValueError(f"box_fit_errors: {len(predictions)} prediction scenes but {len(targets)} target scenes")
     rows = []
@@ -37,6 +41,19 @@ def box_fit_errors(predictions: list[dict], targets: list[dict], min_score: floa
         hit = iou[best, np.arange(len(gt))] > 0
         p, g = boxes[best[hit]], gt[hit]
         rows.append(np.stack([iou[best[hit], np.arange(len(gt))[hit]],
-                              np.abs(wrap_angle(p[:, 4] - g[:, 4])), p[:, 2] - g[:, 2], p[:, 3] - g[:, 3]], 1))
-    table = np.concatenate(rows) if rows else np.zeros((0, 4))
-    return dict(zip(("iou", "heading_error", "length_error", "width_error"), table.T))
+                              np.abs(wrap_angle(p[:, 4] - g[:, 4])), p[:, 2] - g[:, 2], p[:, 3] - g[:, 3],
+                              displacements(target)[hit]], 1))
+    table = np.concatenate(rows) if rows else np.zeros((0, 5))
+    return dict(zip(("iou", "heading_error", "length_error", "width_error", "displacement"), table.T))
+
+
+def displacements(target: dict) -> np.ndarray:
+    """(M,) distance (m) from each box centre to its last valid future position; NaN where none is known."""
+    gt = np.asarray(target["boxes"], dtype=np.float64).reshape(-1, 5)
+    if "futures" not in target:
+        return np.full(len(gt), np.nan)
+    futures = np.asarray(target["futures"], dtype=np.float64)                    # (M, Tf, 3)
+    valid = np.asarray(target["future_valid"], dtype=bool)                        # (M, Tf)
+    last = valid.shape[1] - 1 - np.argmax(valid[:, ::-1], axis=1)                 # (M,) last valid step
+    end = futures[np.arange(len(gt)), last, :2]
+    return np.where(valid.any(1), np.linalg.norm(end - gt[:, :2], axis=1), np.nan)

@@ -18,13 +18,29 @@ boxes; Hungarian matching in L_det teaches the refinement to give such duplicate
 a second chance for an object whose kept box is poor. Only when even the pre-NMS pool is smaller than N (a tiny
 grid) are queries left empty: `valid = False`, zero boxes, and the refinement masks them out.
 
+**Which end is the front** (`ModelConfig.direction_head`; not in the paper, off in every preset). A box and its
+copy turned by pi are the same rectangle, so the IoU loss cannot tell them apart, and an L1 term on (sin theta,
+cos theta) cannot turn a box that points backwards: turning it means passing through theta + pi/2, where the IoU
+loss is worst (the shipped tiny header points half of the cars faster than 5 m/s backwards). With the branch, a second output per pixel, a direction vector
+d = (d_x, d_y), learns the heading on its own (an L1 loss to (cos theta, sin theta), no IoU loss on it), and the
+header turns the box by pi wherever d points against it:
+
+    theta = atan2(sin, cos)            if d . (cos theta, sin theta) >= 0,
+            atan2(sin, cos) + pi       otherwise (sin and cos change sign in `box_params`).
+
+The boxes' own parameters then only need the right axis: L_init's box terms do not see the front
+(`minidetra.losses.init_loss`). Everything that reads `box_params` gets the turned boxes. Trained on tiny
+(results/direction_head/README.md) it pointed 1 % of the moving cars backwards instead of 38 %, but placed the
+boxes worse (AP@0.7 58 % against 75 %), so the shipped checkpoint does not use it.
+
 **Grid ablation** (`pose_init="grid"`, paper Table 4 V1): P^(0) is a regular g x g grid over the RoI with
 g = floor(sqrt(N)) (paper: 20 x 20 = 400 = N), heading 0, a typical car size `GRID_BOX_SIZE`, confidence logit 0;
 the N - g^2 queries left over are invalid.
 
 Differences from the paper: the paper gives four layers per tower at C = 128; tiny uses `header_tower_layers`
 = 2 at `header_channels` = 48. The paper does not say how many pixels enter NMS (we take `pre_nms_topk`), nor what
-fills the queries NMS leaves over (see above), nor how the box branch is initialised (its output bias starts at a
+fills the queries NMS leaves over (see above), nor how a box's front is found (the direction branch above is
+ours), nor how the box branch is initialised (its output bias starts at a
 4.5 m x 2 m box heading along +x; the score bias at a prior probability of 0.01, as RetinaNet does).
 """
 from __future__ import annotations
@@ -73,11 +89,17 @@ class InitialPoseHeader(nn.Module):
         self.score_out = nn.Conv2d(c, 1, 3, padding=1)
         self.box_tower = _tower(c, cfg.header_tower_layers)
         self.box_out = nn.Conv2d(c, 6, 3, padding=1)
+        # the direction branch (module docstring): d = (d_x, d_y) per pixel, read from the box tower
+        self.direction_out = nn.Conv2d(c, 2, 3, padding=1) if cfg.direction_head else None
         nn.init.constant_(self.score_out.bias, -math.log((1.0 - SCORE_PRIOR) / SCORE_PRIOR))
         nn.init.normal_(self.box_out.weight, std=0.01)
         with torch.no_grad():   # (dx, dy, log l, log w, sin, cos) of a typical car heading along +x
             self.box_out.bias.copy_(torch.tensor([0.0, 0.0, math.log(GRID_BOX_SIZE[0]),
                                                   math.log(GRID_BOX_SIZE[1]), 0.0, 1.0]))
+        if self.direction_out is not None:   # d starts along +x too, as the box bias does
+            nn.init.normal_(self.direction_out.weight, std=0.01)
+            with torch.no_grad():
+                self.direction_out.bias.copy_(torch.tensor([1.0, 0.0]))
 
     def fpn(self, maps: list[Tensor]) -> Tensor:
         """maps [f4, f8, f16], each (B, C, L/s, W/s) -> fused (B, C_h, L/4, W/4)."""
@@ -90,11 +112,29 @@ class InitialPoseHeader(nn.Module):
         return self.smooth(top)                                                     # (B, C_h, L/4, W/4)
 
     def forward(self, maps: list[Tensor]) -> dict[str, Tensor]:
-        """Returns {"heatmap": (B, 1, L/4, W/4) logits, "box_params": (B, 6, L/4, W/4)}."""
+        """Returns {"heatmap": (B, 1, L/4, W/4) logits, "box_params": (B, 6, L/4, W/4)}, and with the direction
+        branch also "direction": (B, 2, L/4, W/4), the vectors d that turned the boxes of "box_params"."""
         x = self.fpn(maps)                                                          # (B, C_h, h, w)
         heatmap = self.score_out(self.score_tower(x))                               # (B, 1, h, w)
-        box_params = self.box_out(self.box_tower(x))                                # (B, 6, h, w)
-        return {"heatmap": heatmap, "box_params": box_params}
+        features = self.box_tower(x)                                                # (B, C_h, h, w)
+        box_params = self.box_out(features)                                         # (B, 6, h, w)
+        if self.direction_out is None:
+            return {"heatmap": heatmap, "box_params": box_params}
+        direction = self.direction_out(features)                                    # (B, 2, h, w)
+        return {"heatmap": heatmap, "box_params": face_direction(box_params, direction), "direction": direction}
+
+
+def face_direction(box_params: Tensor, direction: Tensor) -> Tensor:
+    """Turn each pixel's box by pi where its direction vector points against it (module docstring).
+
+    box_params (B, 6, h, w) = (dx, dy, log l, log w, sin, cos); direction (B, 2, h, w) = (d_x, d_y).
+    Returns box_params with (sin, cos) negated where d_x cos + d_y sin < 0. The choice is not differentiated
+    (a sign); the gradient reaches box_params through the product, and none reaches direction.
+    """
+    with torch.no_grad():
+        along = direction[:, 0] * box_params[:, 5] + direction[:, 1] * box_params[:, 4]   # (B, h, w)
+        sign = torch.where(along < 0, -1.0, 1.0).to(box_params.dtype)[:, None]          # (B, 1, h, w)
+    return torch.cat([box_params[:, :4], box_params[:, 4:] * sign], dim=1)
 
 
 @torch.no_grad()
