@@ -37,8 +37,8 @@ half of the cars that move faster than 5 m/s backwards, although its 5 sweeps sh
 vector d is not seen by the IoU loss, so it has no such barrier.
 
 Differences from the paper: the L1 and direction terms above (tiny: init_l1 > 0; no preset has the direction
-branch); when two objects share a pixel, each still
-supervises that pixel's box with its own box (the paper does not say).
+branch); when two objects share a pixel, each still supervises that pixel's box with its own box (the paper does
+not say).
 """
 from __future__ import annotations
 
@@ -73,8 +73,8 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
     """L_init of the initial pose header.
 
     header_outputs: {"heatmap": (B, 1, h, w) logits, "box_params": (B, 6, h, w)}, and "direction" (B, 2, h, w)
-    when the header has the direction branch; the grid covers
-    [-R, R]^2 with R = cfg.model.lidar.roi_half, rows along y, columns along x (docs/design.md).
+    when the header has the direction branch; the grid covers [-R, R]^2 with R = cfg.model.lidar.roi_half, rows
+    along y, columns along x (docs/design.md).
     batch: "boxes" (B, M, 5), "boxes_valid" (B, M).
     Returns {"cls": focal term, "iou": IoU term, "l1": L1 term (unweighted), "dir": direction term (unweighted; 0
     without the branch), "loss": cls + iou + init_l1 * l1 + init_direction * dir, "num_pos": positive pixels}, all
@@ -124,6 +124,6 @@ def init_loss(header_outputs: dict[str, Tensor], batch: dict, cfg: Config) -> di
 
 
 def nearer_end(gt: Tensor, theta: Tensor) -> Tensor:
-    """gt (K, 5) with each heading turned by pi where that brings it nearer to theta (K,) (cos of the difference < 0)."""
+    """gt (K, 5) with each heading turned by pi where that brings it nearer to theta (K,): cos(theta - theta_gt) < 0."""
     back = torch.cos(theta - gt[:, 4]) < 0
     return torch.cat([gt[:, :4], torch.where(back, gt[:, 4] + math.pi, gt[:, 4])[:, None]], dim=-1)

@@ -21,9 +21,9 @@ grid) are queries left empty: `valid = False`, zero boxes, and the refinement ma
 **Which end is the front** (`ModelConfig.direction_head`; not in the paper, off in every preset). A box and its
 copy turned by pi are the same rectangle, so the IoU loss cannot tell them apart, and an L1 term on (sin theta,
 cos theta) cannot turn a box that points backwards: turning it means passing through theta + pi/2, where the IoU
-loss is worst (the shipped tiny header points half of the cars faster than 5 m/s backwards). With the branch, a second output per pixel, a direction vector
-d = (d_x, d_y), learns the heading on its own (an L1 loss to (cos theta, sin theta), no IoU loss on it), and the
-header turns the box by pi wherever d points against it:
+loss is worst (the shipped tiny header points half of the cars faster than 5 m/s backwards). With the branch, a
+second output per pixel, a direction vector d = (d_x, d_y), learns the heading on its own (an L1 loss to
+(cos theta, sin theta), no IoU loss on it), and the header turns the box by pi wherever d points against it:
 
     theta = atan2(sin, cos)            if d . (cos theta, sin theta) >= 0,
             atan2(sin, cos) + pi       otherwise (sin and cos change sign in `box_params`).
@@ -40,8 +40,8 @@ the N - g^2 queries left over are invalid.
 Differences from the paper: the paper gives four layers per tower at C = 128; tiny uses `header_tower_layers`
 = 2 at `header_channels` = 48. The paper does not say how many pixels enter NMS (we take `pre_nms_topk`), nor what
 fills the queries NMS leaves over (see above), nor how a box's front is found (the direction branch above is
-ours), nor how the box branch is initialised (its output bias starts at a
-4.5 m x 2 m box heading along +x; the score bias at a prior probability of 0.01, as RetinaNet does).
+ours), nor how the box branch is initialised (its output bias starts at a 4.5 m x 2 m box heading along +x; the
+score bias at a prior probability of 0.01, as RetinaNet does).
 """
 from __future__ import annotations
 
