@@ -116,8 +116,7 @@ class ModelConfig:
     nms_iou: float = 0.1
     pre_nms_topk: int = 1000          # header pixels per scene that enter NMS (the paper does not say)
     # a header branch that says which end of each box is the front (not in the paper; model/header.py). Off in
-    # every preset: measured on tiny it faced the moving cars right but placed the boxes worse
-    # (results/direction_head/README.md)
+    # every preset so far: results/direction_head/README.md measures it on tiny
     direction_head: bool = False
     # attention order inside a block; letters: L LiDAR, M map, T time, F mode, O object
     attention_order: str = "LMTFO"

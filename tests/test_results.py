@@ -109,7 +109,8 @@ def test_readme_tables_are_the_shipped_json():
     assert len(MARKER.findall(text)) >= 5
     assert main([str(SHIPPED / "README.md"), "--check"]) == 0
     assert main([str(ROOT / "README.md"), "--check"]) == 0                     # the targets table of the README
-    assert main([str(ROOT / "results" / "direction_head" / "README.md"), "--check"]) == 0   # an experiment's record
+    for record in ("direction_head", "direction_head/init_direction_0.2"):                  # experiments' records
+        assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
 
 def _training_scene(index: int, folder: Path, manifest: dict) -> dict:

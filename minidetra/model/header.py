@@ -30,8 +30,9 @@ second output per pixel, a direction vector d = (d_x, d_y), learns the heading o
 
 The boxes' own parameters then only need the right axis: L_init's box terms do not see the front
 (`minidetra.losses.init_loss`). Everything that reads `box_params` gets the turned boxes. Trained on tiny
-(results/direction_head/README.md) it pointed 1 % of the moving cars backwards instead of 38 %, but placed the
-boxes worse (AP@0.7 58 % against 75 %), so the shipped checkpoint does not use it.
+(results/direction_head/README.md) with the direction term at weight 1 it pointed 1 % of the moving cars backwards
+instead of 38 %, but placed the boxes worse (AP@0.7 58 % against 75 %); at weight 0.2, 5 % and AP@0.7 77 %. The
+shipped checkpoint does not use it yet.
 
 **Grid ablation** (`pose_init="grid"`, paper Table 4 V1): P^(0) is a regular g x g grid over the RoI with
 g = floor(sqrt(N)) (paper: 20 x 20 = 400 = N), heading 0, a typical car size `GRID_BOX_SIZE`, confidence logit 0;
