@@ -10,6 +10,7 @@ from minidetra.config import Config, LidarEncoderConfig, ModelConfig, get_config
 from minidetra.geometry import box_corners, encode_box_params, pixel_centres
 from minidetra.losses import (HungarianMatcher, detection_loss, focal_cost, forecasting_loss, heatmap_targets,
                               init_loss, laplace_nll, sigmoid_focal_loss, total_loss, winner_modes)
+from minidetra.model.header import decode_boxes, face_direction
 
 R = 8.0  # RoI half-size of the hand-made grids (m)
 
@@ -159,8 +160,6 @@ def test_no_box_term_turns_a_backward_box_but_the_direction_branch_does():
     """One pixel, one car, Adam from a box pointing backwards (theta_gt + pi, a little off). With the IoU and L1
     terms alone the box never turns round: turning means passing theta_gt + pi/2, where the IoU loss is worst. With
     the direction branch (d learns the heading; the header turns the box where d points against it) it does."""
-    from minidetra.model.header import decode_boxes, face_direction
-
     gt = torch.tensor([[[1.0, -2.0, 4.5, 1.9, 0.3]]], dtype=torch.float64)
     batch = {"boxes": gt, "boxes_valid": torch.ones(1, 1, dtype=torch.bool)}
     heatmap, params, centres = square_header(h=1, w=1)
