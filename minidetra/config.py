@@ -115,8 +115,8 @@ class ModelConfig:
     header_tower_layers: int = 4      # conv layers in each header tower
     nms_iou: float = 0.1
     pre_nms_topk: int = 1000          # header pixels per scene that enter NMS (the paper does not say)
-    # a header branch that says which end of each box is the front (not in the paper; model/header.py). Off in
-    # every preset so far: results/direction_head/README.md measures it on tiny
+    # a header branch that says which end of each box is the front (not in the paper; model/header.py). On in
+    # tiny (and av2); results/direction_head/README.md measures it against tiny without it
     direction_head: bool = False
     # attention order inside a block; letters: L LiDAR, M map, T time, F mode, O object
     attention_order: str = "LMTFO"
@@ -257,20 +257,23 @@ def tiny() -> Config:
     * L_init has an L1 term on the header's boxes (`LossConfig.init_l1` = 0.2, the paper's L_init has none): on
       rotated scenes the IoU loss alone let the header swap length and width and turn the heading by 90 degrees
       for cars along the ego's y axis (minidetra/losses/init_loss.py).
+    * The header has a direction branch (`ModelConfig.direction_head`, its L1 term `LossConfig.init_direction` =
+      0.2): no loss on the rectangle can turn a box that points backwards, and without the branch 38 % of the
+      moving cars got one (model/header.py, results/direction_head/README.md).
     """
     lidar = LidarEncoderConfig(roi_half=WorldConfig.roi_half, voxel_size=0.4, channels=48, pointnet_hidden=32,
                                dynamic_kernels=2, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
     mapc = MapEncoderConfig(width=64, num_layers=3, node_radius=40.0)
     model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=32, num_modes=6,
                         future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=48,
-                        header_tower_layers=2, pre_nms_topk=256)
+                        header_tower_layers=2, pre_nms_topk=256, direction_head=True)
     # The shipped checkpoint trains on 2048 generated scenes, each batch randomly rotated about the ego (the toy
     # world's traffic runs mostly along the ego's road; without rotation the detector only knows cars along x):
     # checkpoints/tiny/README.md. Every 2nd step is logged, so that a test can replay the first logged steps in a
     # few seconds.
     train = TrainConfig(steps=2500, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
                         log_every=2, ckpt_every=250, seed=0, augment_rotate=True, augment_quarter=0.5)
-    return Config(model=model, loss=LossConfig(init_l1=0.2), train=train)
+    return Config(model=model, loss=LossConfig(init_l1=0.2, init_direction=0.2), train=train)
 
 
 def av2() -> Config:

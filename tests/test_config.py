@@ -36,14 +36,14 @@ def test_sweep_times():
 
 def test_a_renamed_field_is_read_under_its_old_name():
     """MapEncoderConfig.map_half (a disc's radius, not the world's square map_half) is now node_radius; configs
-    written before -- the shipped checkpoint's, ablation job records -- still load, and equal today's."""
+    written before (ablation job records) still load, and equal today's."""
     from minidetra.checkpoint import read_checkpoint
 
     old = to_dict(tiny())
     old["model"]["map"]["map_half"] = old["model"]["map"].pop("node_radius")
     assert from_dict(Config, old) == tiny()
     shipped = read_checkpoint(Path(__file__).resolve().parents[1] / "checkpoints" / "tiny" / "model.pt")
-    assert shipped["config"].model.map.node_radius == 40.0                     # written as map_half
+    assert shipped["config"] == tiny()                                # and the shipped checkpoint's is today's tiny
 
 
 def test_nested_configs_are_read_from_the_type_hints():

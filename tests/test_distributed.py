@@ -44,7 +44,12 @@ def ddp_config():
     # its exact grid coordinates, and there the last-bit differences of the ranks' summed gradients after step 1
     # can flip a discrete choice (NMS, top-N, matching): a sensitivity of this comparison, not a DDP difference.
     cfg = dc.replace(cfg, train=dc.replace(cfg.train, augment_quarter=0.0))
-    return dc.replace(cfg, model=dc.replace(cfg.model, lidar=dc.replace(cfg.model.lidar, dropout=0.0)))
+    # The header's direction branch is off for the same reason: which end of a box is the front is a discrete
+    # choice too (a sign of d . heading near 0 in an untrained header). With it, step 3's gradient norm differed by
+    # 1.2e-4 (relative) and a stem weight by more than 1e-4; without it, every logged value agrees to 4e-6 and every
+    # weight to 3e-5 (measured). The tiny-preset test below runs DDP with the branch.
+    model = dc.replace(cfg.model, direction_head=False, lidar=dc.replace(cfg.model.lidar, dropout=0.0))
+    return dc.replace(cfg, model=model)
 
 
 def tiny_config():

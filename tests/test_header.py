@@ -172,9 +172,9 @@ def test_direction_branch_turns_the_boxes_that_point_against_it():
     # every turned box now faces d: d . (cos theta, sin theta) >= 0 at every pixel
     theta = after[..., 4]
     assert ((direction[:, 0] * torch.cos(theta) + direction[:, 1] * torch.sin(theta)) >= -1e-12).all()
-    # the model: tiny with the branch switched on (no preset has it: results/direction_head/README.md)
-    assert not tiny().model.direction_head and not paper().model.direction_head
-    cfg = dataclasses.replace(tiny().model, direction_head=True)
+    # the model: tiny has the branch (results/direction_head/README.md), the paper's header has none
+    assert tiny().model.direction_head and not paper().model.direction_head
+    cfg = tiny().model
     header = InitialPoseHeader(cfg)
     c = cfg.lidar.channels
     out = header([torch.randn(2, c, 12, 10), torch.randn(2, c, 6, 5), torch.randn(2, c, 3, 3)])
@@ -183,5 +183,6 @@ def test_direction_branch_turns_the_boxes_that_point_against_it():
     assert ((d[:, 0] * bp[:, 5] + d[:, 1] * bp[:, 4]) >= 0).all()
     (bp.sum() + d.sum()).backward()                                              # both branches learn
     assert header.box_out.weight.grad is not None and header.direction_out.weight.grad is not None
-    assert "direction" not in InitialPoseHeader(tiny().model)([torch.randn(1, c, 8, 8), torch.randn(1, c, 4, 4),
-                                                                torch.randn(1, c, 2, 2)])
+    without = dataclasses.replace(cfg, direction_head=False)
+    assert "direction" not in InitialPoseHeader(without)([torch.randn(1, c, 8, 8), torch.randn(1, c, 4, 4),
+                                                          torch.randn(1, c, 2, 2)])

@@ -109,7 +109,7 @@ def test_readme_tables_are_the_shipped_json():
     assert len(MARKER.findall(text)) >= 5
     assert main([str(SHIPPED / "README.md"), "--check"]) == 0
     assert main([str(ROOT / "README.md"), "--check"]) == 0                     # the targets table of the README
-    for record in ("direction_head", "direction_head/init_direction_0.2"):                  # experiments' records
+    for record in ("direction_head", "without_direction_head"):                              # experiments' records
         assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
 
@@ -139,11 +139,12 @@ def test_first_logged_training_steps_reproduce(tmp_path):
     shipped = [json.loads(line) for line in (SHIPPED / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in shipped[:2]] == [2, 4] and shipped[-1]["step"] == tc.steps
 
-    # The shipped run used 2 threads. Float sums are split differently at another thread count, and after a few
-    # steps such last-bit differences change which header boxes survive NMS (at 1 thread step 2 still agrees to
-    # 1e-4 but step 4's box L1 differs by ~2 %); at 2 threads the replay agrees to 1e-5.
+    # The shipped run used 1 thread (checkpoints/tiny/README.md). Float sums are split differently at another
+    # thread count, and after a few steps such last-bit differences change which header boxes survive NMS (the
+    # previous checkpoint, trained at 2 threads and replayed at 1: step 2 agreed to 1e-4, step 4's box L1 differed
+    # by ~2 %); at the run's own thread count the replay agrees to 1e-5.
     threads = torch.get_num_threads()
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     try:
         replayed = _replay(cfg, manifest, tmp_path, steps=4)
     finally:
@@ -520,13 +521,16 @@ def test_long_ablation_state_is_what_its_command_collects():
     missing = [tuple(m.rsplit(" seed ", 1)) for m in results["missing"]]
     assert sorted(finished + [(n, int(s)) for n, s in missing]) == sorted(work)
     assert finished == [job for job in work if job in finished]                   # the command's order
-    # The table was trained before L_init got its L1 term (LossConfig.init_l1, minidetra/losses/init_loss.py) and
-    # before the quarter turns of the augmentation (TrainConfig.augment_quarter): its rows are the jobs of the tiny
-    # preset of then, and so not jobs of today's preset (notebook 11 says so).
+    # The table was trained before L_init got its L1 term (LossConfig.init_l1, minidetra/losses/init_loss.py),
+    # before the quarter turns of the augmentation (TrainConfig.augment_quarter) and before the header's direction
+    # branch (ModelConfig.direction_head): its rows are the jobs of the tiny preset of then, and so not jobs of
+    # today's preset (notebook 11 says so). A run without the branch ignores init_direction, and the rows hold its
+    # default.
     tiny = get_config("tiny")
-    before = dataclasses.replace(tiny, loss=dataclasses.replace(tiny.loss, init_l1=0.0),
+    before = dataclasses.replace(tiny, model=dataclasses.replace(tiny.model, direction_head=False),
+                                 loss=dataclasses.replace(tiny.loss, init_l1=0.0, init_direction=1.0),
                                  train=dataclasses.replace(tiny.train, augment_quarter=0.0))
-    assert tiny.loss.init_l1 > 0 and tiny.train.augment_quarter > 0
+    assert tiny.loss.init_l1 > 0 and tiny.train.augment_quarter > 0 and tiny.model.direction_head
     for row in results["variants"]:
         job = (row["name"], results["steps"], "unused", results["data"], results["val_data"], 2, False,
                row["seed"], results["split"])

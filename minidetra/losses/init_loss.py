@@ -27,17 +27,17 @@ settled on one of them per direction: right for cars along the ego's x axis, (w,
 y (median heading error 80 degrees, length and width swapped; measured by rotating the evaluation split by 90
 degrees). Every block anchors its waypoints and pose encodings on that heading, and the blocks' own L1 term
 (weight beta = 0.01) never turned it. The L1 term is zero only for the parametrisation whose theta is the heading of
-the car (front included) and whose l is its length. (Front and back remain the weakest part of the trained
-header's boxes: checkpoints/tiny/README.md, "Front and back".)
+the car (front included) and whose l is its length. (Which end is the front it cannot teach: the direction
+term below does, checkpoints/tiny/README.md, "Front and back".)
 
 Why the direction term. No term on (sin theta, cos theta) can turn a box that points backwards: the IoU loss is
 the same for theta and theta + pi and worst in between, at theta + pi/2, so gradient descent from the wrong end
-stays there (`tests/test_losses.py` shows it on one pixel). The tiny header trained with the L1 term alone pointed
+stays there (`tests/test_losses.py` shows it on one pixel). A tiny header trained with the L1 term alone pointed
 half of the cars that move faster than 5 m/s backwards, although its 5 sweeps show where they go. The direction
 vector d is not seen by the IoU loss, so it has no such barrier.
 
-Differences from the paper: the L1 and direction terms above (tiny: init_l1 > 0; no preset has the direction
-branch); when two objects share a pixel, each still supervises that pixel's box with its own box (the paper does
+Differences from the paper: the L1 and direction terms above (tiny: init_l1 > 0 and the direction branch with
+init_direction > 0); when two objects share a pixel, each still supervises that pixel's box with its own box (the paper does
 not say).
 """
 from __future__ import annotations
