@@ -37,8 +37,8 @@ half of the cars that move faster than 5 m/s backwards, although its 5 sweeps sh
 vector d is not seen by the IoU loss, so it has no such barrier.
 
 Differences from the paper: the L1 and direction terms above (tiny: init_l1 > 0 and the direction branch with
-init_direction > 0); when two objects share a pixel, each still supervises that pixel's box with its own box (the paper does
-not say).
+init_direction > 0); when two objects share a pixel, each still supervises that pixel's box with its own box (the
+paper does not say).
 """
 from __future__ import annotations
 

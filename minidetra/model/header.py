@@ -21,9 +21,10 @@ grid) are queries left empty: `valid = False`, zero boxes, and the refinement ma
 **Which end is the front** (`ModelConfig.direction_head`; not in the paper, on in tiny). A box and its
 copy turned by pi are the same rectangle, so the IoU loss cannot tell them apart, and an L1 term on (sin theta,
 cos theta) cannot turn a box that points backwards: turning it means passing through theta + pi/2, where the IoU
-loss is worst (a tiny header trained without the branch pointed half of the cars faster than 5 m/s backwards). With the branch, a
-second output per pixel, a direction vector d = (d_x, d_y), learns the heading on its own (an L1 loss to
-(cos theta, sin theta), no IoU loss on it), and the header turns the box by pi wherever d points against it:
+loss is worst (a tiny header trained without the branch pointed half of the cars faster than 5 m/s backwards).
+With the branch, a second output per pixel, a direction vector d = (d_x, d_y), learns the heading on its own (an
+L1 loss to (cos theta, sin theta), no IoU loss on it), and the header turns the box by pi wherever d points
+against it:
 
     theta = atan2(sin, cos)            if d . (cos theta, sin theta) >= 0,
             atan2(sin, cos) + pi       otherwise (sin and cos change sign in `box_params`).
@@ -32,7 +33,8 @@ The boxes' own parameters then only need the right axis: L_init's box terms do n
 (`minidetra.losses.init_loss`). Everything that reads `box_params` gets the turned boxes. Trained on tiny
 (results/direction_head/README.md) with the direction term at weight 1 it pointed 1 % of the moving cars backwards
 instead of 38 %, but placed the boxes worse (AP@0.7 58 % against 75 %); at weight 0.2 (tiny's `init_direction`),
-5 % and AP@0.7 77 %: the shipped checkpoint.
+5 % and AP@0.7 77 % (both with half the training scenes quarter-turned: results/quarter_share_0.5/). The shipped
+checkpoint has the branch at weight 0.2.
 
 **Grid ablation** (`pose_init="grid"`, paper Table 4 V1): P^(0) is a regular g x g grid over the RoI with
 g = floor(sqrt(N)) (paper: 20 x 20 = 400 = N), heading 0, a typical car size `GRID_BOX_SIZE`, confidence logit 0;
