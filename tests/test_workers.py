@@ -30,6 +30,13 @@ def test_a_failed_job_is_one_line_naming_it():
         run_each(worker_jobs.refuse_two, [1, 2, 3], 1, name=lambda x: f"job {x}")
 
 
+def _as_in_a_terminal() -> None:
+    """preexec_fn of the children below: SIGINT back to its default. A shell starts a background job (`cmd &`
+    without job control, as a CI script may run this suite) with SIGINT ignored, children inherit that, and a
+    Python started with SIGINT ignored never raises KeyboardInterrupt: the Ctrl-C these tests send would be lost."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait_for(paths: list[Path], timeout: float = 60) -> None:
     deadline = time.monotonic() + timeout
     while not all(p.exists() for p in paths):
@@ -55,7 +62,7 @@ def test_a_stop_request_reaches_the_running_jobs_which_save_and_end(tmp_path, si
             sys.exit(130)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_as_in_a_terminal)
     try:
         _wait_for([tmp_path / "a.started", tmp_path / "b.started"])
         proc.send_signal(sig)
@@ -86,7 +93,7 @@ def test_ctrl_c_to_a_parallel_ablation_stops_its_trainings_and_exits(tmp_path):
     out = tmp_path / "ablate"
     proc = subprocess.Popen([sys.executable, "-m", "minidetra", "ablate", "--out", str(out), "--steps", "5000",
                              "--jobs", "2", "--variants", "full", "one_block"], cwd=REPO, stderr=subprocess.PIPE,
-                            text=True, start_new_session=True)
+                            text=True, start_new_session=True, preexec_fn=_as_in_a_terminal)
     try:
         _wait_for([out / v / "seed0" / "log.jsonl" for v in ("full", "one_block")], timeout=240)   # training
         proc.send_signal(signal.SIGINT)
