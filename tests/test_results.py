@@ -109,7 +109,9 @@ def test_readme_tables_are_the_shipped_json():
     assert len(MARKER.findall(text)) >= 5
     assert main([str(SHIPPED / "README.md"), "--check"]) == 0
     assert main([str(ROOT / "README.md"), "--check"]) == 0                     # the targets table of the README
-    for record in ("direction_head", "without_direction_head", "quarter_share_0.5", "seed_1"):   # experiments' records
+    # the experiments' records
+    records = ("direction_head", "without_direction_head", "quarter_share_0.5", "seed_1", "seed_2", "steps_3500")
+    for record in records:
         assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
 
