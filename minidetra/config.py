@@ -251,7 +251,7 @@ def tiny() -> Config:
       well under a second.
     * C = 48 LiDAR/header channels and K = 2 dynamic-conv kernels instead of 128 and 4, d = 64 instead of 128
       (keeps the shipped checkpoint under 10 MB); N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
-    * Fewer heads and graph layers; batch 4 and 2500 steps instead of batch 16 and 240k steps.
+    * Fewer heads and graph layers; batch 4 and 3500 steps instead of batch 16 and 240k steps.
     * Training scenes are rotated about the ego at random (`TrainConfig.augment_rotate`), a quarter of them by a
       multiple of 90 degrees (`augment_quarter`); the paper uses no augmentation that it describes.
     * L_init has an L1 term on the header's boxes (`LossConfig.init_l1` = 0.2, the paper's L_init has none): on
@@ -271,7 +271,7 @@ def tiny() -> Config:
     # world's traffic runs mostly along the ego's road; without rotation the detector only knows cars along x):
     # checkpoints/tiny/README.md. Every 2nd step is logged, so that a test can replay the first logged steps in a
     # few seconds.
-    train = TrainConfig(steps=2500, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
+    train = TrainConfig(steps=3500, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
                         log_every=2, ckpt_every=250, seed=0, augment_rotate=True, augment_quarter=0.25)
     return Config(model=model, loss=LossConfig(init_l1=0.2, init_direction=0.2), train=train)
 

@@ -18,7 +18,11 @@ number in a README cannot drift from the evaluation it quotes. Kinds:
 * ``rotations FILE FILE ...``: AP@0.5, AP@0.7, minADE@6 and MR@6 of the final block for each file (the same
   split rotated about the ego by the file's "rotation_deg"), with the change from the first file;
 * ``targets FILE [ROTATED ...]``: the results issue's targets (`target_checks`), each with its figure and
-  "met" / "missed".
+  "met" / "missed";
+* ``runs DIR DIR ...``: one row per training run, from the folders that hold its evaluation
+  (``eval_test256.json`` and ``eval_test256_rot{30,45,90,180}.json``, the layout of `checkpoints/tiny/` and of
+  the records in `results/`): the final block's AP@0.5, AP@0.7, minADE@6 and MR@6, AP@0.5 turned by 45°, the
+  moving cars' minADE@6 across the ego's axis over along it, and how many targets the run meets.
 """
 from __future__ import annotations
 
@@ -159,6 +163,26 @@ def targets_table(results: list[dict]) -> str:
     return _markdown(["target", "measured", ""], rows)
 
 
+RUN_ANGLES = (30, 45, 90, 180)                    # the rotated copies of the split that every run folder holds
+
+
+def runs_table(folders: list[Path], labels: list[str]) -> str:
+    """One row per run folder (see the module docstring); `labels` name the rows."""
+    rows = []
+    for folder, label in zip(folders, labels):
+        res = json.loads((folder / "eval_test256.json").read_text())
+        rotated = [json.loads((folder / f"eval_test256_rot{deg}.json").read_text()) for deg in RUN_ANGLES]
+        final, at45 = res["final"], rotated[RUN_ANGLES.index(45)]["final"]
+        heading = res["baselines"]["dynamic_by_heading"]
+        across, along = heading["across"]["final"]["ade@6"], heading["along"]["final"]["ade@6"]
+        checks = target_checks(res, rotated)
+        rows.append([label] + [cell(final, k) for k in ("ap@0.5", "ap@0.7", "ade@6", "mr@6")]
+                    + [cell(at45, "ap@0.5"), "n/a" if None in (across, along) else f"{across / along:.2f}x",
+                       f"{sum(ok is True for _, _, ok in checks)} of {len(checks)}"])
+    return _markdown(["run", "AP@0.5", "AP@0.7", "minADE K=6", "MR K=6", "AP@0.5 at 45°",
+                      "moving cars' minADE K=6, across / along ego x", "targets met"], rows)
+
+
 KINDS = {"blocks": blocks_table, "dynamic": dynamic_table}
 
 
@@ -167,13 +191,15 @@ def render(spec: str, folder: Path) -> str:
     kind, *files = spec.split()
     if not files:
         raise ValueError(f"table marker {spec!r}: name a kind and at least one JSON file")
+    if kind == "runs":                              # folders, labelled by their path without the leading ../
+        return runs_table([folder / f for f in files], [re.sub(r"^(\.\./|\./)+", "", f) for f in files])
     results = [json.loads((folder / f).read_text()) for f in files]
     if kind == "rotations":
         return rotations_table(results)
     if kind == "targets":
         return targets_table(results)
     if kind not in KINDS or len(files) != 1:
-        raise ValueError(f"table marker {spec!r}: kind must be one of {sorted(KINDS) + ['rotations', 'targets']} "
+        raise ValueError(f"table marker {spec!r}: kind must be one of {sorted(KINDS) + ['rotations', 'runs', 'targets']} "
                          f"({'one file' if kind in KINDS else 'files'} after it)")
     return KINDS[kind](results[0])
 

@@ -110,7 +110,8 @@ def test_readme_tables_are_the_shipped_json():
     assert main([str(SHIPPED / "README.md"), "--check"]) == 0
     assert main([str(ROOT / "README.md"), "--check"]) == 0                     # the targets table of the README
     # the experiments' records
-    records = ("direction_head", "without_direction_head", "quarter_share_0.5", "seed_1", "seed_2", "steps_3500")
+    records = ("direction_head", "without_direction_head", "quarter_share_0.5", "steps_2500_seed0", "steps_2500_seed1",
+               "steps_2500_seed2", "steps_3500_seed1", "steps_3500_seed2")
     for record in records:
         assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
@@ -141,12 +142,12 @@ def test_first_logged_training_steps_reproduce(tmp_path):
     shipped = [json.loads(line) for line in (SHIPPED / "train_log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in shipped[:2]] == [2, 4] and shipped[-1]["step"] == tc.steps
 
-    # The shipped run used 1 thread (checkpoints/tiny/README.md). Float sums are split differently at another
-    # thread count, and after a few steps such last-bit differences change which header boxes survive NMS (the
-    # previous checkpoint, trained at 2 threads and replayed at 1: step 2 agreed to 1e-4, step 4's box L1 differed
+    # The shipped run used 2 threads (checkpoints/tiny/README.md). Float sums are split differently at another
+    # thread count, and after a few steps such last-bit differences change which header boxes survive NMS (an
+    # earlier checkpoint, trained at 2 threads and replayed at 1: step 2 agreed to 1e-4, step 4's box L1 differed
     # by ~2 %); at the run's own thread count the replay agrees to 1e-5.
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(2)
     try:
         replayed = _replay(cfg, manifest, tmp_path, steps=4)
     finally:
@@ -372,6 +373,38 @@ def test_target_checks_and_report_cells_on_hand_made_results():
     assert cell({"ap@0.5": 0.9512, "ci": {"ap@0.5": [0.94, 0.96]}}, "ap@0.5") == "95.1 [94.0, 96.0]"
     assert cell({"ade@6": None}, "ade@6") == "n/a"
     assert "(-7.0)" in rotations_table([results, turned])                      # AP@0.5 97 -> 90: -7 points
+
+
+def test_runs_table_rows_are_each_folders_json(tmp_path):
+    """`runs` tables: one row per run folder, its figures read from that folder's JSON (hand-made here: two runs,
+    one meeting the cross-traffic target and one not), labelled by the path without its leading ../"""
+    from minidetra.report import RUN_ANGLES, render
+
+    def run(folder, ap5, ap45, across):
+        folder.mkdir(parents=True)
+        row = {"block": 1, "ap@0.5": ap5, "ap@0.7": 0.7, "ade@6": 1.5, "mr@6": 0.3, "ade@1": 3.0, "fde@1": 6.0,
+               "mr@1": 0.4}
+        base = {"ade@1": 4.0, "fde@1": 8.0, "mr@1": 0.5}
+        res = {"blocks": [{**row, "block": 0, "ade@6": 7.0}, row], "final": row,
+               "baselines": {"cv_cascade": base, "dynamic_objects": {"blocks": [row], "cv_cascade": base},
+                             "dynamic_by_heading": {"along": {"final": {"ade@6": 2.0}},
+                                                    "across": {"final": {"ade@6": across}}}}}
+        (folder / "eval_test256.json").write_text(json.dumps(res))
+        for deg in RUN_ANGLES:
+            turned = {"rotation_deg": deg, "final": {**row, "ap@0.5": ap45 if deg == 45 else ap5}}
+            (folder / f"eval_test256_rot{deg}.json").write_text(json.dumps(turned))
+
+    run(tmp_path / "a" / "good", 0.96, 0.95, 2.8)
+    run(tmp_path / "b", 0.90, 0.80, 3.2)
+    (tmp_path / "readme").mkdir()                                          # the README's own folder
+    table = render("runs ../a/good ../b", tmp_path / "readme").splitlines()
+    assert len(table) == 4 and table[0].startswith("| run | AP@0.5 |")
+    good, bad = (line.split(" | ") for line in table[2:])
+    assert good[0] == "| a/good" and good[1] == "96.0" and good[5] == "95.0" and good[6] == "1.40x"
+    assert bad[0] == "| b" and bad[1] == "90.0" and bad[5] == "80.0" and bad[6] == "1.60x"
+    # both miss AP@0.7's +3 points, minADE@6 <= 1 m and MR@6 <= 20 %; b also AP@0.5 >= 95 %, cross traffic (1.6x)
+    # and AP@0.5 at 45° (10 points down)
+    assert good[7] == "18 of 21 |" and bad[7] == "15 of 21 |"
 
 
 def test_ablation_runs_are_reused_only_for_the_same_job(tmp_path, monkeypatch):
