@@ -199,7 +199,8 @@ def render(spec: str, folder: Path) -> str:
     if kind == "targets":
         return targets_table(results)
     if kind not in KINDS or len(files) != 1:
-        raise ValueError(f"table marker {spec!r}: kind must be one of {sorted(KINDS) + ['rotations', 'runs', 'targets']} "
+        kinds = sorted(KINDS) + ["rotations", "runs", "targets"]
+        raise ValueError(f"table marker {spec!r}: kind must be one of {kinds} "
                          f"({'one file' if kind in KINDS else 'files'} after it)")
     return KINDS[kind](results[0])
 
@@ -216,8 +217,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     stale = []
     for path in args.files:
-        text = path.read_text(encoding="utf-8")
-        new = refresh(text, path.parent)
+        try:
+            text = path.read_text(encoding="utf-8")
+            new = refresh(text, path.parent)
+        except (OSError, ValueError, KeyError) as err:     # a missing or broken JSON file: one line, no change
+            reason = f"missing key {err}" if isinstance(err, KeyError) else str(err)
+            print(f"error: {path}: {reason}", file=sys.stderr)
+            return 1
         if new != text:
             stale.append(path)
             if not args.check:

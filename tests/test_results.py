@@ -375,6 +375,17 @@ def test_target_checks_and_report_cells_on_hand_made_results():
     assert "(-7.0)" in rotations_table([results, turned])                      # AP@0.5 97 -> 90: -7 points
 
 
+def test_report_names_a_missing_json_in_one_line_and_keeps_the_readme(tmp_path, capsys):
+    from minidetra.report import main
+    readme = tmp_path / "README.md"
+    text = "# r\n\n<!-- table: blocks nowhere.json -->\nold table\n<!-- end table -->\n"
+    readme.write_text(text)
+    assert main([str(readme)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(readme) in err and "nowhere.json" in err
+    assert readme.read_text() == text
+
+
 def test_runs_table_rows_are_each_folders_json(tmp_path):
     """`runs` tables: one row per run folder, its figures read from that folder's JSON (hand-made here: two runs,
     one meeting the cross-traffic target and one not), labelled by the path without its leading ../"""
