@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from minidetra import libm
+
 
 def wrap_angle(angle):
     """Angles (radians; torch tensor, numpy array or float) wrapped to (-pi, pi]: pi - ((pi - angle) mod 2 pi)."""
@@ -33,5 +35,7 @@ def wrap_angle_np(theta: np.ndarray) -> np.ndarray:
 
 def wrap_angle_np_complex(theta):
     """The simulator's roads and traffic (`minidetra.sim.roads`, `minidetra.sim.traffic`): the argument of the
-    unit complex number exp(i theta), in [-pi, pi] (numpy array or scalar)."""
-    return np.angle(np.exp(1j * theta))
+    unit complex number exp(i theta), in [-pi, pi] (numpy array or scalar). It is computed as
+    atan2(sin theta, cos theta) with `minidetra.libm`, which is what np.angle(np.exp(1j * theta)) gives bit for bit
+    with the C library's functions, on every CPU (numpy's own np.angle may call SVML's atan2; see `minidetra.libm`)."""
+    return libm.arctan2(libm.sin(theta), libm.cos(theta))

@@ -145,18 +145,21 @@ def test_first_logged_training_steps_reproduce(tmp_path):
     # The shipped run used 2 threads (checkpoints/tiny/README.md). Float sums are split differently at another
     # thread count, and after a few steps such last-bit differences change which header boxes survive NMS (an
     # earlier checkpoint, trained at 2 threads and replayed at 1: step 2 agreed to 1e-4, step 4's box L1 differed
-    # by ~2 %); at the run's own thread count the replay agrees to 1e-5.
+    # by ~2 %); at the run's own thread count, on the AVX-512 machine it was trained on, the replay agrees
+    # to 1e-5. Another CPU runs other torch kernels, which round differently: on an AVX2-only AMD EPYC, step 2's
+    # losses agreed to 5e-6 and its gradient norm to 1.1e-4, step 4's values to 2.5e-3. Hence the tolerances:
+    # 1e-3 at step 2 and 1e-2 at step 4.
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
         replayed = _replay(cfg, manifest, tmp_path, steps=4)
     finally:
         torch.set_num_threads(threads)
-    for old in shipped[:2]:
+    for old, rel in zip(shipped[:2], (1e-3, 1e-2)):
         new = replayed[old["step"]]
         assert set(new) == set(old) - {"step", "elapsed_s"}
         for key, value in new.items():
-            assert value == pytest.approx(old[key], rel=1e-4, abs=1e-6), f"step {old['step']}: {key}"
+            assert value == pytest.approx(old[key], rel=rel, abs=1e-6), f"step {old['step']}: {key}"
 
 
 def _replay(cfg, manifest: dict, folder: Path, steps: int) -> dict[int, dict]:

@@ -6,6 +6,8 @@ generate a scene is a benchmark, not a test: `python -m minidetra bench data`.
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from shapely.geometry import Polygon
@@ -97,6 +99,35 @@ def test_same_seed_same_bytes_different_seed_different_scene(scenes):
     other = scenes[SEEDS[1]]
     assert not np.array_equal(scenes[SEEDS[0]]["lane_points"], other["lane_points"])
     assert not np.array_equal(scenes[SEEDS[0]]["points"], other["points"])
+
+
+def _one_ulp_off(fn):
+    """`fn` with every float result moved one unit in the last place up: how another CPU's numpy may round."""
+    def shifted(*args, **kwargs):
+        out = np.asarray(fn(*args, **kwargs))
+        if out.dtype.kind == "c":
+            return np.nextafter(out.real, np.inf) + 1j * np.nextafter(out.imag, np.inf)
+        return np.nextafter(out, np.inf)
+    return shifted
+
+
+def test_scene_bytes_do_not_depend_on_how_numpy_rounds_its_transcendental_functions(scenes, monkeypatch):
+    """numpy computes np.sin, np.cos, np.tan, np.arctan2 (and np.angle through it) with Intel's SVML on AVX-512
+    CPUs and with the C library elsewhere, which round differently in the last bit. The simulator and the
+    augmentation use `minidetra.libm` instead, so a numpy that rounds every such result otherwise leaves the
+    scene bytes as they are."""
+    from minidetra.data.augment import rotate_scene
+    before = rotate_scene(scenes[SEEDS[0]], 0.7, WorldConfig().roi_half)
+    for name in ("sin", "cos", "tan", "arctan2", "angle", "exp"):
+        monkeypatch.setattr(np, name, _one_ulp_off(getattr(np, name)))
+    assert np.sin(0.5) != math.sin(0.5)                                    # the patch is in place
+    for seed in SEEDS[:2]:
+        again = generate_scene(seed)
+        for key, arr in scenes[seed].items():
+            assert arr.tobytes() == again[key].tobytes(), (seed, key)
+    after = rotate_scene(scenes[SEEDS[0]], 0.7, WorldConfig().roi_half)
+    for key, arr in before.items():
+        assert np.asarray(arr).tobytes() == np.asarray(after[key]).tobytes(), key
 
 
 def test_angles_are_wrapped(scenes):

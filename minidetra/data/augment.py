@@ -61,6 +61,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from minidetra import libm
 from minidetra.angles import wrap_angle
 from minidetra.config import TrainConfig, WorldConfig
 from minidetra.data.schema import SCENE_ARRAYS, float32_angles
@@ -123,7 +124,8 @@ def _points_on_targets(scene: dict, sweep_dt: float, margin: float = POINT_MARGI
     sweep = np.clip(H - 1 + np.rint(pts[:, 3] / sweep_dt).astype(np.int64), 0, H - 1)   # (P,)
     pose = hist[:, sweep].astype(np.float64)                                   # (N, P, 3)
     dx, dy = pts[None, :, 0] - pose[..., 0], pts[None, :, 1] - pose[..., 1]    # (N, P)
-    c, s = np.cos(pose[..., 2]), np.sin(pose[..., 2])
+    heading = hist[..., 2].astype(np.float64)                                  # (N, H): one angle per sweep
+    c, s = libm.cos(heading)[:, sweep], libm.sin(heading)[:, sweep]             # (N, P)
     along, across = c * dx + s * dy, -s * dx + c * dy                          # box frame (N, P)
     return ((np.abs(along) <= 0.5 * boxes[:, 2:3] + margin)
             & (np.abs(across) <= 0.5 * boxes[:, 3:4] + margin))
@@ -133,7 +135,7 @@ def _points_on_structures(scene: dict, margin: float = POINT_MARGIN) -> np.ndarr
     """(P,) bool: the point lies in the footprint of a static structure (grown by `margin` m)."""
     xy, g = scene["points"][:, :2].astype(np.float64), scene["structures"].astype(np.float64)
     dx, dy = xy[None, :, 0] - g[:, 0:1], xy[None, :, 1] - g[:, 1:2]           # (G, P)
-    c, s = np.cos(g[:, 4:5]), np.sin(g[:, 4:5])
+    c, s = libm.cos(g[:, 4:5]), libm.sin(g[:, 4:5])
     inside = ((np.abs(c * dx + s * dy) <= 0.5 * g[:, 2:3] + margin)
               & (np.abs(-s * dx + c * dy) <= 0.5 * g[:, 3:4] + margin))               # (G, P)
     return inside.any(axis=0)

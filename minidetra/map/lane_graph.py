@@ -32,6 +32,7 @@ import math
 import numpy as np
 import torch
 
+from minidetra import libm
 from minidetra.config import MapEncoderConfig
 
 SUCCESSOR, PREDECESSOR, LEFT, RIGHT = 0, 1, 2, 3
@@ -118,7 +119,7 @@ def resample_lane(points: np.ndarray, spacing: float) -> dict[str, np.ndarray]:
     denom = np.hypot(*a.T) * np.hypot(*b.T) * np.hypot(*(q1 - q0).T)
     curvature = np.where(denom > 1e-9, 2.0 * cross / np.maximum(denom, 1e-12), 0.0)   # Menger curvature
     return {"centre": pm, "start": p0, "end": p1, "length": s1 - s0, "arclength": sm,
-            "heading": np.arctan2(chord[:, 1], chord[:, 0]), "curvature": curvature}
+            "heading": libm.arctan2(chord[:, 1], chord[:, 0]), "curvature": curvature}
 
 
 def _nearest_pairs(src: np.ndarray, dst: np.ndarray, pos: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from minidetra import libm
 from minidetra.config import WorldConfig
 
 
@@ -29,8 +30,10 @@ def ray_directions(cfg: WorldConfig, heading: float, azimuth_phase: float) -> np
     """Unit ray directions (R, 3) in the world frame for a sensor facing `heading`; R = beams x azimuths."""
     elev = np.deg2rad(np.linspace(cfg.lidar_elev_min_deg, cfg.lidar_elev_max_deg, cfg.lidar_beams))     # (E,)
     azim = heading + azimuth_phase + np.arange(cfg.lidar_azimuth_steps) * 2 * np.pi / cfg.lidar_azimuth_steps
-    e, a = np.meshgrid(elev, azim, indexing="ij")                                                    # (E, A)
-    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)               # (E, A, 3)
+    cos_e, sin_e = libm.cos(elev)[:, None], libm.sin(elev)[:, None]                                 # (E, 1)
+    cos_a, sin_a = libm.cos(azim)[None, :], libm.sin(azim)[None, :]                                 # (1, A)
+    up = np.broadcast_to(sin_e, (elev.size, azim.size))                                             # (E, A)
+    dirs = np.stack([cos_e * cos_a, cos_e * sin_a, up], axis=-1)                                     # (E, A, 3)
     return dirs.reshape(-1, 3)
 
 
@@ -47,7 +50,7 @@ def cast_rays(origin: np.ndarray, dirs: np.ndarray, boxes: np.ndarray) -> tuple[
     if len(boxes) == 0:
         return t_ground, np.full(len(dirs), -1)
     # 2) Rays and origin in each box's frame (rotation about z by -theta, box centre at the origin).
-    c, s = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])                                              # (B,)
+    c, s = libm.cos(boxes[:, 4]), libm.sin(boxes[:, 4])                                              # (B,)
     ox, oy = origin[0] - boxes[:, 0], origin[1] - boxes[:, 1]
     o_local = np.stack([c * ox + s * oy, -s * ox + c * oy, np.full(len(boxes), origin[2])], 1)  # (B, 3)
     dx = dirs[:, None, 0] * c + dirs[:, None, 1] * s                                             # (R, B)

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from minidetra import libm
 from minidetra.angles import wrap_angle_np_complex
 from minidetra.data.schema import BOUNDARY_CURB, BOUNDARY_DASHED, BOUNDARY_NONE, BOUNDARY_SOLID
 
@@ -70,13 +71,13 @@ def resample(points: np.ndarray, spacing: float = LANE_SPACING) -> np.ndarray:
 def vertex_headings(points: np.ndarray) -> np.ndarray:
     """Unwrapped heading (S,) of a polyline at each vertex (central differences), radians."""
     d = np.gradient(points, axis=0)                                                 # (S, 2)
-    return np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    return np.unwrap(libm.arctan2(d[:, 1], d[:, 0]))
 
 
 def left_normals(points: np.ndarray) -> np.ndarray:
     """Unit normals (S, 2) pointing to the left of the driving direction of a polyline."""
     h = vertex_headings(points)
-    return np.stack([-np.sin(h), np.cos(h)], axis=1)
+    return np.stack([-libm.sin(h), libm.cos(h)], axis=1)
 
 
 def bezier(p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, samples: int = 64) -> np.ndarray:
@@ -88,9 +89,9 @@ def bezier(p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, samples: int = 
     """
     chord = float(np.linalg.norm(p3 - p0))
     delta = abs(float(wrap_angle_np_complex(h3 - h0)))
-    k = chord / 3.0 if delta < 1e-3 else 4.0 / 3.0 * np.tan(delta / 4) * chord / (2 * np.sin(delta / 2))
-    p1 = p0 + k * np.array([np.cos(h0), np.sin(h0)])
-    p2 = p3 - k * np.array([np.cos(h3), np.sin(h3)])
+    k = chord / 3.0 if delta < 1e-3 else 4.0 / 3.0 * libm.tan(delta / 4) * chord / (2 * libm.sin(delta / 2))
+    p1 = p0 + k * np.array([libm.cos(h0), libm.sin(h0)])
+    p2 = p3 - k * np.array([libm.cos(h3), libm.sin(h3)])
     u = np.linspace(0.0, 1.0, samples)[:, None]
     return (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u ** 2 * p2 + u ** 3 * p3
 
@@ -108,12 +109,12 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray, margin: float = 0.0) -> bool:
     def corners(box: np.ndarray) -> np.ndarray:
         x, y, l, w, th = box[:5]
         l, w = l + 2 * margin, w + 2 * margin
-        c, s = np.cos(th), np.sin(th)
+        c, s = libm.cos(th), libm.sin(th)
         local = np.array([[l, w], [l, -w], [-l, -w], [-l, w]]) / 2
         return np.array([x, y]) + local @ np.array([[c, s], [-s, c]])            # (4, 2)
     ca, cb = corners(a), corners(b)
     for th in (a[4], a[4] + np.pi / 2, b[4], b[4] + np.pi / 2):
-        axis = np.array([np.cos(th), np.sin(th)])
+        axis = np.array([libm.cos(th), libm.sin(th)])
         pa, pb = ca @ axis, cb @ axis
         if pa.max() < pb.min() or pb.max() < pa.min():
             return False
@@ -237,7 +238,7 @@ def _junction(rng: np.random.Generator, world_half: float, n_arms: int) -> RoadN
     roads, inbound, outbound = [], [], []
     for a, phi in enumerate(angles):
         n, w, v = params[road_of_arm[a]]
-        u = np.array([np.cos(phi), np.sin(phi)])
+        u = np.array([libm.cos(phi), libm.sin(phi)])
         length = world_half - r0
         centre = r0 * u + np.linspace(0.0, length, int(length / 0.5) + 1)[:, None] * u
         road = Road(centre, n, w, v, park_range=(8.0, length - 5.0))
@@ -289,7 +290,7 @@ def _single_road(rng: np.random.Generator, world_half: float, curved: bool) -> R
     else:
         heading, turn = np.zeros_like(s), 0.0
     # 2) Integrate the heading into a polyline and put its middle (the arc's middle) at the origin.
-    d = np.stack([np.cos(heading), np.sin(heading)], axis=1) * step
+    d = np.stack([libm.cos(heading), libm.sin(heading)], axis=1) * step
     centre = np.concatenate([[[0.0, 0.0]], np.cumsum(d[:-1], axis=0)])
     mid = len(centre) // 2
     centre = centre - centre[mid]
@@ -315,8 +316,8 @@ def _single_road(rng: np.random.Generator, world_half: float, curved: bool) -> R
         p0, h0 = src.points[-1], vertex_headings(src.points)[-1]
         radius = rng.uniform(12.0, 16.0)
         h3 = h0 - np.pi / 2 + np.deg2rad(rng.uniform(-15.0, 15.0))
-        p3 = p0 + radius * np.array([np.cos(h0), np.sin(h0)]) + radius * np.array([np.sin(h0), -np.cos(h0)])
-        stub = resample(p3 + np.linspace(0.0, 110.0, 111)[:, None] * np.array([np.cos(h3), np.sin(h3)]))
+        p3 = p0 + radius * np.array([libm.cos(h0), libm.sin(h0)]) + radius * np.array([libm.sin(h0), -libm.cos(h0)])
+        stub = resample(p3 + np.linspace(0.0, 110.0, 111)[:, None] * np.array([libm.cos(h3), libm.sin(h3)]))
         lanes.append(Lane(stub, w, SPEED_LIMITS[0], (BOUNDARY_CURB, BOUNDARY_CURB)))
         turn_pts = resample(bezier(p0, h0, p3, h3))
         limit = min(v, float(np.sqrt(TURN_LATERAL_ACC / max(max_curvature(turn_pts), 1e-6))))
@@ -351,11 +352,11 @@ def _add_structures(rng: np.random.Generator, net: RoadNetwork, count: int, worl
         setback = road.half_width + PARKING_STRIP + SIDEWALK + rng.uniform(0.3, 2.5)
         i = min(int(np.searchsorted(s_road, s)), len(s_road) - 1)
         heading = h_roads[r][i]
-        normal = np.array([-np.sin(heading), np.cos(heading)])
+        normal = np.array([-libm.sin(heading), libm.cos(heading)])
         centre = road.centre[i] + side * normal * (setback + depth / 2)
         box = np.array([centre[0], centre[1], length, depth, heading, height])
         # 2) Reject it if a lane centreline comes too close, or it overlaps a structure or leaves the world.
-        c, sn = np.cos(heading), np.sin(heading)
+        c, sn = libm.cos(heading), libm.sin(heading)
         rel = lane_pts - centre
         u, v = rel @ np.array([c, sn]), rel @ np.array([-sn, c])
         if np.any((np.abs(u) < length / 2 + clearance) & (np.abs(v) < depth / 2 + clearance)):

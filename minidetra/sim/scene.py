@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from minidetra import libm
 from minidetra.angles import wrap_angle_np
 from minidetra.config import WorldConfig
 from minidetra.data.schema import BEHAVIOURS, FORMAT_VERSION, float32_angles
@@ -99,7 +100,7 @@ def simulate_world(seed: int, cfg: WorldConfig = WorldConfig(), route_seed: int 
 # ------------------------------------------------------------------------------------------------------------
 def to_frame(pose: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """Poses (..., 3) or points (..., 2) given in the world, expressed in the frame with world pose `frame`."""
-    c, s = np.cos(frame[2]), np.sin(frame[2])
+    c, s = libm.cos(frame[2]), libm.sin(frame[2])
     dx, dy = pose[..., 0] - frame[0], pose[..., 1] - frame[1]
     xy = np.stack([c * dx + s * dy, -s * dx + c * dy], axis=-1)
     if pose.shape[-1] == 2:

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from minidetra import libm
 from minidetra.angles import wrap_angle_np_complex
 from minidetra.sim.roads import RoadNetwork, arc_length, boxes_overlap, vertex_headings
 
@@ -368,7 +369,7 @@ def _place_parked(rng: np.random.Generator, net: RoadNetwork, size: tuple[np.nda
             k = min(int(np.searchsorted(s_roads[r], rng.uniform(*road.park_range))), len(s_roads[r]) - 1)
             side = rng.choice([-1.0, 1.0])                      # -1: right of the forward direction
             h = h_roads[r][k]
-            normal = np.array([-np.sin(h), np.cos(h)])
+            normal = np.array([-libm.sin(h), libm.cos(h)])
             xy = road.centre[k] + side * normal * (road.half_width + CURB_GAP + width[i] / 2)
             theta = h if side < 0 else h + np.pi
             box = np.array([xy[0], xy[1], length[i], width[i], theta])
@@ -464,20 +465,21 @@ def _leaders_in_corridor(table: LaneTable, traffic: Traffic, pose: np.ndarray, v
     half = traffic.length / 2
     lane = np.maximum(traffic.lane, 0)
     rel = pose[None, :, :2] - pose[:, None, :2]                                                    # (n, n, 2)
-    c, s = np.cos(pose[:, 2]), np.sin(pose[:, 2])
+    c, s = libm.cos(pose[:, 2]), libm.sin(pose[:, 2])
     lon = rel[..., 0] * c[:, None] + rel[..., 1] * s[:, None]
     lat = -rel[..., 0] * s[:, None] + rel[..., 1] * c[:, None]
     dh = pose[None, :, 2] - pose[:, None, 2]
-    c_dh, s_dh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+    cos_dh = libm.cos(dh)
+    c_dh, s_dh = np.abs(cos_dh), np.abs(libm.sin(dh))
     extent = c_dh * half[None, :] + s_dh * traffic.width[None, :] / 2        # j's half-size along i's heading
     extent_side = s_dh * half[None, :] + c_dh * traffic.width[None, :] / 2   # ... and across it
     # Vehicles on parallel neighbour lanes, or driving the other way, never meet here (lanes keep them apart).
     parallel = table.neighbours[lane[:, None], lane[None, :]] & moving[:, None] & moving[None, :]
-    near = (moving[:, None] & valid[None, :] & ~np.eye(n, dtype=bool) & ~parallel & (np.cos(dh) > ONCOMING_COS)
+    near = (moving[:, None] & valid[None, :] & ~np.eye(n, dtype=bool) & ~parallel & (cos_dh > ONCOMING_COS)
             & (lon > 0) & (lon < half[:, None] + extent + CORRIDOR_AHEAD)
             & (np.abs(lat) < traffic.width[:, None] / 2 + extent_side + CORRIDOR_SIDE))
     gap = np.where(near, lon - half[:, None] - extent, np.inf)
-    return gap, np.maximum(traffic.speed[None, :] * np.cos(dh), 0.0)
+    return gap, np.maximum(traffic.speed[None, :] * cos_dh, 0.0)
 
 
 def _red_lines(table: LaneTable, traffic: Traffic, valid: np.ndarray,
