@@ -7,24 +7,24 @@ in the last place, but they do not round alike. The simulator must make the same
 every machine: the data manifest checks each scene file against its sha256, and the evaluation split and the
 shipped checkpoint's training scenes are regenerated from their seeds (`minidetra.data.io`). Before this module,
 regenerating on an AVX2-only machine the scenes made on an AVX-512 one gave other bytes for 10 of data_tiny's
-80 scenes and 30 of the evaluation split's 256 (float32 values near zero off by up to 4.4e-16).
+80 scenes, 244 of the 2048 training scenes and 30 of the 256 evaluation scenes (float32 values near zero off by
+up to 4.4e-16).
 
 The functions here call Python's `math` module element by element: the C library's `sin`, `cos`, `tan` and
-`atan2`, on every CPU the same code. That is what numpy computes on a CPU without AVX-512, so the
-scenes made there are unchanged (the 256 evaluation scenes, made on such a machine before and after: the same
-bytes). Element by element is slower than numpy's SIMD loops, but the simulator's arrays are small and single
-angles skip the array: 128 scenes on one core took 43.4 s and 40.6 s, against 43.2 s and 39.9 s before
-(alternating runs, same machine). `np.hypot` is not among
-the functions numpy sends to SVML and is used as it is; `math.hypot` is not a substitute, since
-Python computes it with an algorithm of its own that rounds differently.
+`atan2`, on every CPU the same code. That is what numpy computes on a CPU without AVX-512, so the scenes made
+there are unchanged (the 256 evaluation scenes, made on such a machine before and after: the same bytes).
+Element by element is slower than numpy's SIMD loops, but the simulator's arrays are small and single angles skip
+the array: 128 scenes on one core took 43.4 s and 40.6 s, against 43.2 s and 39.9 s before (alternating runs,
+same machine). `np.hypot` is not among the functions numpy sends to SVML and is used as it is; `math.hypot` is
+not a substitute, since Python computes it with an algorithm of its own that rounds differently.
 
 What stays machine-dependent: another C library (macOS's, musl) may round a value differently. The sha256 check
 then fails, and `check-data` names the scene.
 
-Use these in the simulator and wherever a scene's arrays depend on the result (`minidetra.sim`,
-`minidetra.angles.wrap_angle_np_complex`, the augmentation's rotations and point masks in `minidetra.data.augment`,
-the lane graph's headings in `minidetra.map.lane_graph`). Model code uses torch, whose kernels also differ between CPUs; the
-tests compare its results with tolerances.
+Use these in the simulator and wherever a scene's arrays depend on the result: `minidetra.sim`,
+`minidetra.angles.wrap_angle_np_complex`, the augmentation's rotations and point masks (`minidetra.data.augment`)
+and the lane graph's headings (`minidetra.map.lane_graph`). Model code uses torch, whose kernels also differ
+between CPUs; the tests compare its results with tolerances.
 """
 from __future__ import annotations
 

@@ -148,17 +148,18 @@ def test_first_logged_training_steps_reproduce(tmp_path):
     # by ~2 %); at the run's own thread count, on the AVX-512 machine it was trained on, the replay agrees
     # to 1e-5. Another CPU runs other torch kernels, which round differently: on an AVX2-only AMD EPYC, step 2's
     # losses agreed to 5e-6 and its gradient norm to 1.1e-4, step 4's values to 2.5e-3. Hence the tolerances:
-    # 1e-3 at step 2 and 1e-2 at step 4.
+    # at step 2 1e-4 for the losses and 1e-3 for the gradient norm, at step 4 1e-2.
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
         replayed = _replay(cfg, manifest, tmp_path, steps=4)
     finally:
         torch.set_num_threads(threads)
-    for old, rel in zip(shipped[:2], (1e-3, 1e-2)):
+    for old in shipped[:2]:
         new = replayed[old["step"]]
         assert set(new) == set(old) - {"step", "elapsed_s"}
         for key, value in new.items():
+            rel = 1e-2 if old["step"] == 4 else 1e-3 if key == "grad_norm" else 1e-4
             assert value == pytest.approx(old[key], rel=rel, abs=1e-6), f"step {old['step']}: {key}"
 
 
