@@ -545,8 +545,8 @@ def _train_loop(cfg: Config, out: Path, run: _Run, scenes: SceneCache, stop_afte
             if done % tc.ckpt_every == 0:
                 save(out / f"ckpt_{done:06d}.pt")
                 save(last)
-    if done > run.start and done % tc.ckpt_every != 0:
-        save(last)
+    if (done > run.start and done % tc.ckpt_every != 0) or saved is None:
+        save(last)          # (saved is None: a stop before the first step of a new run; last.pt then holds step 0)
     if (stopping or stop["signal"] is not None) and done < end:
         why = signal.Signals(stop["signal"]).name if stop["signal"] is not None else "stopped on another rank"
         raise TrainingInterrupted(f"interrupted at step {done} of {tc.steps} ({why}); "

@@ -200,6 +200,39 @@ def test_sigint_mid_step_stops_between_steps_and_resume_is_exact(tmp_path, monke
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_stop_request_before_the_first_step_still_leaves_a_run_to_resume(tmp_path, monkeypatch):
+    """SIGTERM after the run folder is set up (its config and empty log written) but before step 1 -- what
+    `ablate --jobs 2` sends its trainings on Ctrl-C, which can land there (a CI run did): training stops at step 0,
+    last.pt holds step 0 (before the fix none was written, although the ablation said every running job had saved
+    its last step, and --resume refused the folder), and --resume then reproduces the uninterrupted run."""
+    import os
+    import signal
+
+    import minidetra.train as train_module
+    from minidetra.train import TrainingInterrupted
+
+    cfg = small_config(steps=3, ckpt_every=1000)
+    cfg = dc.replace(cfg, model=dc.replace(cfg.model, dropout=0.1))
+    whole = train(cfg, tmp_path / "a", DATA, num_scenes=3, progress=False)
+    real_batches = train_module._batches
+
+    def batches_then_sigterm(*args):
+        os.kill(os.getpid(), signal.SIGTERM)                 # lands before the loop's first stop check
+        return real_batches(*args)
+
+    monkeypatch.setattr(train_module, "_batches", batches_then_sigterm)
+    with pytest.raises(TrainingInterrupted, match="interrupted at step 0 of 3 \\(SIGTERM\\).*--resume"):
+        train(cfg, tmp_path / "b", DATA, num_scenes=3, progress=False)
+    monkeypatch.setattr(train_module, "_batches", real_batches)
+    assert read_checkpoint(tmp_path / "b" / LAST_NAME)["step"] == 0
+    rest = train(cfg, tmp_path / "b", DATA, num_scenes=3, resume=True, progress=False)
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "elapsed_s"} for r in rows]   # noqa: E731
+    assert drop(rest) == drop(whole)
+    a = read_checkpoint(tmp_path / "a" / LAST_NAME)["model"]
+    b = read_checkpoint(tmp_path / "b" / LAST_NAME)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_a_second_training_into_a_busy_run_folder_is_refused(tmp_path):
     import subprocess
     import sys
