@@ -574,7 +574,11 @@ def test_runs_of_todays_ablation_grid_are_reused_by_its_command():
         assert row is not None, done
         log = [json.loads(line) for line in (done.parent / "log.jsonl").read_text().splitlines()]
         assert log[-1]["step"] == 1500 and row["final_loss"] == log[-1]["total"], done
-        assert row["final"]["mr@6"] is not None, done                            # recall reached 80 %
+        forecast = [row["final"][k] for k in ("mr@1", "mr@6", "ade@1", "ade@6", "fde@1", "fde@6", "bfde@6")]
+        assert all(v is None for v in forecast) or None not in forecast, done   # all n/a, or all measured
+        if name == "full":                                                      # the full model reaches 80 %
+            assert None not in forecast, done                                   # recall (a weak variant, such
+                                                                                # as grid_init, need not)
 
 
 def test_long_ablation_state_is_what_its_command_collects():
