@@ -84,8 +84,10 @@ def paper_table():
     return namespace["PAPER"]
 
 
-def test_nb11_exercise_1_verdict(paper_table):
-    table = json.loads((REPO / "results" / "ablations_1500.json").read_text())
+@pytest.mark.parametrize("table_file", ["ablate1500_v2/results.json", "ablations_1500.json"])
+def test_nb11_exercise_1_verdict(paper_table, table_file):
+    """On the table notebook 11 reads (today's preset, partial while it trains) and on the older complete grid."""
+    table = json.loads((REPO / "results" / table_file).read_text())
     check = nb11.check_exercise_1
     fails(check, scaffold("11", "exercise-11-scaffold-1")["verdict"], table, paper_table, match="not written")
     fails(check, verdict_by_means, table, paper_table, match="ranges over seeds do not overlap|compare directions")
