@@ -339,7 +339,10 @@ def run_ablations(out: str | Path, steps: int = DEFAULT_STEPS, variants: Sequenc
     results = {"steps": steps, "seed": seeds[0], "seeds": list(seeds), "variant_seeds": k, "data": str(data),
                "val_data": str(val_data), "split": split,
                "batch_size": get_config("tiny").train.batch_size, "jobs": jobs,
-               "wall_s": round(sum(row["train_s"] for row in rows) if collect else time.perf_counter() - start, 1),
+               # train_s: the training of every run in the table, whether trained by this command or reused;
+               # wall_s: how long this command ran (a rerun that reuses finished runs takes only the rest)
+               "train_s": round(sum(row["train_s"] for row in rows), 1),
+               "wall_s": round(time.perf_counter() - start, 1),
                "command": f"python -m minidetra ablate --out {out} --steps {steps} --jobs {jobs}"
                           + ("" if str(data) == "data_tiny" else f" --data {data}")
                           + ("" if str(val_data) == "data_tiny" else f" --val-data {val_data}")
@@ -415,6 +418,14 @@ TABLE_ORDER = ("occ_ap", "traj_ap", "ap@0.3", "ap@0.5", "ap@0.7", "mr@1", "mr@6"
                "fde@6", "bfde@6")
 
 
+def training_minutes(results: dict) -> str:
+    """'N min of training in all, R runs'. A table written before `train_s` was recorded has only the wall clock
+    of the one command that trained all its runs (`wall_s`)."""
+    if "train_s" not in results:
+        return f"{results['wall_s'] / 60:.0f} min of training"
+    return f"{results['train_s'] / 60:.0f} min of training in all, {len(results['variants'])} runs"
+
+
 def format_markdown(results: dict) -> str:
     """Markdown tables of the final block's metrics (AP, MR in %; distances in metres): with one seed a row per
     variant; with several, a row per variant with mean ± half the range over its seeds, * marking a variant whose
@@ -426,7 +437,7 @@ def format_markdown(results: dict) -> str:
              f"{', '.join(map(str, seeds))}, trained on {results['data']}/train, evaluated on "
              f"{results.get('val_data', results['data'])}/{results['split']} "
              f"(final block). `n/a`: recall never reaches 80 % (in at least one seed).", "",
-             f"Command: `{results['command']}` ({results['wall_s'] / 60:.0f} min of training)", ""]
+             f"Command: `{results['command']}` ({training_minutes(results)})", ""]
     if results.get("missing"):
         lines += [f"**Partial table**: {len(results['missing'])} run(s) not finished yet "
                   f"({', '.join(results['missing'])}); rerun the command to train them.", ""]
@@ -485,7 +496,7 @@ def run_ablate(args: argparse.Namespace) -> int:
                             args.device, args.precision, args.replace)
     print((args.out / "results.md").read_text())
     print(f"wrote {args.out / 'results.json'} and {args.out / 'results.md'} "
-          f"({results['wall_s'] / 60:.1f} min of training)")
+          f"({training_minutes(results)}; this command ran {results['wall_s'] / 60:.1f} min)")
     return 0
 
 

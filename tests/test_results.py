@@ -532,6 +532,21 @@ def test_ablation_order_runs_the_noise_floor_first(tmp_path, monkeypatch):
         ablations.run_ablations(tmp_path, 3, ("full",), jobs=1, seeds=(0,), variant_seeds=2)
 
 
+def test_ablation_table_counts_the_training_of_reused_runs(tmp_path, monkeypatch):
+    """A rerun that reuses finished runs (an ablation trained over several sittings) still reports the training of
+    every run in the table, not only how long the last sitting took (it used to write that as 'min of training')."""
+    import minidetra.ablations as ablations
+
+    seconds = {0: 600.0, 1: 900.0}                       # as if trained in earlier sittings: run_variant reuses them
+    monkeypatch.setattr(ablations, "run_variant", lambda job: {
+        "name": job[0], "seed": job[7], "paper_row": "DeTra", "train_s": seconds[job[7]], "final": {"ap@0.5": 0.5}})
+    monkeypatch.setattr(ablations, "format_markdown", lambda results: "")
+    results = ablations.run_ablations(tmp_path, 3, ("full",), jobs=1, seeds=(0, 1))
+    assert results["train_s"] == 1500.0 and results["wall_s"] < 60
+    assert ablations.training_minutes(results) == "25 min of training in all, 2 runs"
+    assert ablations.training_minutes({"wall_s": 120.0}) == "2 min of training"    # a table from before train_s
+
+
 def test_multi_seed_table_gives_mean_spread_and_marks_only_differences_beyond_the_noise():
     from minidetra.ablations import format_markdown, resolved, summarize
 
