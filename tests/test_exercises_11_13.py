@@ -86,7 +86,7 @@ def paper_table():
 
 @pytest.mark.parametrize("table_file", ["ablate1500_v2/results.json", "ablations_1500.json"])
 def test_nb11_exercise_1_verdict(paper_table, table_file):
-    """On the table notebook 11 reads (today's preset, partial while it trains) and on the older complete grid."""
+    """On the table notebook 11 reads (the grid of today's preset) and on the grid of the preset before."""
     table = json.loads((REPO / "results" / table_file).read_text())
     check = nb11.check_exercise_1
     fails(check, scaffold("11", "exercise-11-scaffold-1")["verdict"], table, paper_table, match="not written")

@@ -594,7 +594,7 @@ def test_runs_of_todays_ablation_grid_are_reused_by_its_command():
         if name == "full":                                                      # the full model reaches 80 %
             assert None not in forecast, done                                   # recall (a weak variant, such
                                                                                 # as grid_init, need not)
-    from minidetra.ablations import format_markdown                            # its partial table (--collect)
+    from minidetra.ablations import format_markdown                            # its table (--collect)
     table = json.loads((store / "results.json").read_text())                   # is of exactly these runs
     assert sorted((r["name"], r["seed"]) for r in table["variants"]) == sorted(
         (d.parent.parent.name, int(d.parent.name.removeprefix("seed"))) for d in runs)
