@@ -504,3 +504,48 @@ def test_scenes_generated_from_seeds_train_exactly_as_their_folder(tmp_path, cap
     capsys.readouterr()
     assert main(["train", "--config", "tiny", "--out", str(tmp_path / "c"), "--generate", "3", "--data", "x"]) == 1
     assert capsys.readouterr().err.strip() == "error: --generate replaces --data: give one of them"
+
+
+def test_fused_adamw_makes_the_reference_loops_update():
+    """build_optimizer's fused kernel against torch's reference AdamW loop, on the tiny model's 707 tensors and
+    both weight-decay groups: the same gradients give the same weights after a few steps."""
+    from minidetra.model.detra import DeTra
+    from minidetra.train import build_optimizer
+    cfg = tiny()
+    torch.manual_seed(0)
+    models = [DeTra(cfg.model), DeTra(cfg.model)]
+    models[1].load_state_dict(models[0].state_dict())
+    fused, loop = build_optimizer(models[0], cfg.train), build_optimizer(models[1], cfg.train, fused=False)
+    assert fused.param_groups[0]["fused"] and not loop.param_groups[0]["fused"]
+    assert [g["weight_decay"] for g in fused.param_groups] == [cfg.train.weight_decay, 0.0]
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(3):
+        grads = [torch.randn(p.shape, generator=gen) for p in models[0].parameters()]
+        for model, opt in zip(models, (fused, loop)):
+            for p, g in zip(model.parameters(), grads):
+                p.grad = g.clone()
+            opt.step()
+    for (name, a), b in zip(models[0].named_parameters(), models[1].parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
+    assert not torch.equal(models[0].blocks[0].pose_update.gru.weight_ih_l0,
+                           DeTra(cfg.model).blocks[0].pose_update.gru.weight_ih_l0)   # the steps did move it
+
+
+def test_a_run_started_with_the_loop_optimizer_resumes_with_it(tmp_path, monkeypatch):
+    """A run from before the fused kernel (its checkpoint's optimiser state says fused=False) resumes with torch's
+    loop, so its resumed steps are the ones it would have taken."""
+    cfg = small_config(steps=4)
+    reference = train_mod.build_optimizer
+    monkeypatch.setattr(train_mod, "build_optimizer", lambda model, tc: reference(model, tc, fused=False))
+    whole = train(cfg, tmp_path / "a", DATA, num_scenes=3, progress=False)
+    train(cfg, tmp_path / "b", DATA, num_scenes=3, stop_after=2, progress=False)
+    monkeypatch.setattr(train_mod, "build_optimizer", reference)          # today's default: fused
+    seen = []
+    step = torch.optim.AdamW.step
+    monkeypatch.setattr(torch.optim.AdamW, "step", lambda self, *a, **k: (seen.append(
+        self.param_groups[0]["fused"]), step(self, *a, **k))[1])
+    part2 = train(cfg, tmp_path / "b", DATA, num_scenes=3, resume=True, progress=False)
+    assert seen == [False, False]
+    drop = ("elapsed_s",)
+    assert [{k: v for k, v in r.items() if k not in drop} for r in part2[-2:]] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in whole[-2:]]
