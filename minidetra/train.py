@@ -89,9 +89,10 @@ def build_optimizer(model: nn.Module, cfg: TrainConfig, fused: bool = True) -> t
 
     `fused` (where the parameters live on a device of `FUSED_DEVICES`) picks torch's fused AdamW kernel: one
     multi-threaded pass over all parameters instead of a few element-wise operators per tensor (the tiny model
-    has 707 tensors; the update took 33 ms of a 1.1 s step on 2 cores, fused 7 ms). The update is AdamW's all the
-    same; ``fused=False`` is torch's reference loop, and `tests/test_train.py` checks that both give the same
-    weights. A resumed run keeps the kernel it was started with (the checkpoint's optimiser state names it).
+    has 707 tensors; on a 2-core AVX2 EPYC the update took 33 ms of a 1.1 s step, fused 7 ms). The update is
+    AdamW's all the same; ``fused=False`` is torch's reference loop, and `tests/test_train.py` checks that both
+    give the same weights. A resumed run keeps the kernel it was started with (the checkpoint's optimiser state
+    names it).
     """
     decay = [p for p in model.parameters() if p.requires_grad and p.dim() >= 2 and not _is_query_param(model, p)]
     ids = {id(p) for p in decay}

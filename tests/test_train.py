@@ -515,6 +515,7 @@ def test_fused_adamw_makes_the_reference_loops_update():
     torch.manual_seed(0)
     models = [DeTra(cfg.model), DeTra(cfg.model)]
     models[1].load_state_dict(models[0].state_dict())
+    start = [p.detach().clone() for p in models[0].parameters()]
     fused, loop = build_optimizer(models[0], cfg.train), build_optimizer(models[1], cfg.train, fused=False)
     assert fused.param_groups[0]["fused"] and not loop.param_groups[0]["fused"]
     assert [g["weight_decay"] for g in fused.param_groups] == [cfg.train.weight_decay, 0.0]
@@ -527,8 +528,7 @@ def test_fused_adamw_makes_the_reference_loops_update():
             opt.step()
     for (name, a), b in zip(models[0].named_parameters(), models[1].parameters()):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=name)
-    assert not torch.equal(models[0].blocks[0].pose_update.gru.weight_ih_l0,
-                           DeTra(cfg.model).blocks[0].pose_update.gru.weight_ih_l0)   # the steps did move it
+    assert all(not torch.equal(p, p0) for p, p0 in zip(models[0].parameters(), start))   # every tensor moved
 
 
 def test_a_run_started_with_the_loop_optimizer_resumes_with_it(tmp_path, monkeypatch):
