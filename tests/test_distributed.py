@@ -137,7 +137,7 @@ def ranks(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ddp")
     os.environ["OMP_NUM_THREADS"] = "1"                   # inherited by the spawned ranks: one thread each
     mp.spawn(_rank, args=(2, _free_port(), str(folder)), nprocs=2, join=True)
-    return [torch.load(folder / f"rank{r}.pt", weights_only=False) for r in range(2)], folder
+    return [torch.load(folder / f"rank{r}.pt", weights_only=True) for r in range(2)], folder
 
 
 def test_global_batchnorm_equals_batchnorm_on_the_whole_batch(ranks):

@@ -39,7 +39,7 @@ def bench_generate(scenes: int = 100) -> dict[str, float]:
         kb = np.array([f.stat().st_size / 1e3 for f in files])
         points, targets = [], []
         for f in files:
-            with np.load(f) as scene:
+            with np.load(f, allow_pickle=False) as scene:
                 points.append(len(scene["points"]))
                 targets.append(len(scene["boxes"]))
     return {"generate_s": seconds, "kb_mean": float(kb.mean()), "kb_min": float(kb.min()),
