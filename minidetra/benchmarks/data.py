@@ -26,6 +26,7 @@ import numpy as np
 
 from minidetra.benchmarks.timing import time_call
 from minidetra.data.dataset import SceneDataset, collate_scenes
+from minidetra.data.io import load_scene
 
 
 def bench_generate(scenes: int = 100) -> dict[str, float]:
@@ -39,9 +40,9 @@ def bench_generate(scenes: int = 100) -> dict[str, float]:
         kb = np.array([f.stat().st_size / 1e3 for f in files])
         points, targets = [], []
         for f in files:
-            with np.load(f, allow_pickle=False) as scene:
-                points.append(len(scene["points"]))
-                targets.append(len(scene["boxes"]))
+            scene = load_scene(f)                         # the project's validated reader
+            points.append(len(scene["points"]))
+            targets.append(len(scene["boxes"]))
     return {"generate_s": seconds, "kb_mean": float(kb.mean()), "kb_min": float(kb.min()),
             "kb_max": float(kb.max()), "points": float(np.mean(points)), "targets": float(np.mean(targets))}
 
