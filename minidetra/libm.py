@@ -1,4 +1,4 @@
-"""Sine, cosine, tangent and arc tangent whose last bit does not depend on the CPU.
+"""Sine, cosine, tangent, arc tangent and power whose last bit does not depend on the CPU.
 
 Why this exists: numpy chooses, when it is imported, a SIMD implementation of `np.sin`, `np.cos`, `np.tan` and
 `np.arctan2` for float64 by what the CPU offers. On a CPU with AVX-512 (x86-64-v4) it calls Intel's SVML; on
@@ -10,8 +10,13 @@ regenerating on an AVX2-only machine the scenes made on an AVX-512 one gave othe
 80 scenes, 244 of the 2048 training scenes and 30 of the 256 evaluation scenes (float32 values near zero off by
 up to 4.4e-16).
 
-The functions here call Python's `math` module element by element: the C library's `sin`, `cos`, `tan` and
-`atan2`, on every CPU the same code. That is what numpy computes on a CPU without AVX-512, so the scenes made
+The same holds for `x ** p` on a float64 array for p other than 2 (numpy's `np.power`; `x ** 2` is computed as
+`x * x`, exactly): regenerating the shipped checkpoint's 2048 training scenes on an AMD EPYC with AVX-512 gave
+other bytes for 11 of them, the cubic Bezier curves of the junction lanes (`minidetra.sim.roads.bezier`,
+`(1 - u) ** 3`) one ulp off, until the simulator's powers went through `power` below.
+
+The functions here call Python's `math` module element by element: the C library's `sin`, `cos`, `tan`,
+`atan2` and `pow`, on every CPU the same code. That is what numpy computes on a CPU without AVX-512, so the scenes made
 there are unchanged (the 256 evaluation scenes, made on such a machine before and after: the same bytes).
 Element by element is slower than numpy's SIMD loops, but the simulator's arrays are small and single angles skip
 the array: 128 scenes on one core took 43.4 s and 40.6 s, against 43.2 s and 39.9 s before (alternating runs,
@@ -34,6 +39,7 @@ import numpy as np
 
 _SIN, _COS, _TAN = (np.frompyfunc(fn, 1, 1) for fn in (math.sin, math.cos, math.tan))
 _ATAN2 = np.frompyfunc(math.atan2, 2, 1)
+_POW = np.frompyfunc(math.pow, 2, 1)
 _SCALARS = (float, int, np.floating, np.integer)
 
 
@@ -67,3 +73,11 @@ def arctan2(y, x):
     if isinstance(y, _SCALARS) and isinstance(x, _SCALARS):
         return np.float64(math.atan2(y, x))
     return _array(_ATAN2, y, x)
+
+
+def power(x, p):
+    """x raised to the power p, as `x ** p` (for p other than 2: numpy computes `x * x` for `x ** 2`, exactly, but
+    sends other powers of float64 arrays to SVML's pow on AVX-512 CPUs)."""
+    if isinstance(x, _SCALARS) and isinstance(p, _SCALARS):
+        return np.float64(math.pow(x, p))
+    return _array(_POW, x, p)

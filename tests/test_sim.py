@@ -130,6 +130,46 @@ def test_scene_bytes_do_not_depend_on_how_numpy_rounds_its_transcendental_functi
         assert np.asarray(arr).tobytes() == np.asarray(after[key]).tobytes(), key
 
 
+# Train scene 214 of the shipped checkpoint's training data (seed 0, checkpoints/tiny/train_manifest.json): its
+# junction lanes are cubic Bezier curves whose `(1 - u) ** 3` numpy's AVX-512 pow rounded otherwise.
+SVML_POWER_SEED = 2526281955258255879
+
+
+def _scene_digests(seeds) -> dict:
+    import hashlib
+    return {(seed, key): hashlib.sha256(np.ascontiguousarray(arr).tobytes()).hexdigest()
+            for seed in seeds for key, arr in generate_scene(seed).items()}
+
+
+def test_scene_bytes_are_the_same_with_numpys_avx512_loops_switched_off():
+    """numpy picks its SIMD loops when it is imported, by what the CPU offers; `NPY_DISABLE_CPU_FEATURES` switches
+    the AVX-512 ones off, which is what a CPU without AVX-512 runs. A scene generated in a process without them has
+    the bytes of one generated here. Only an AVX-512 CPU can tell the two apart (elsewhere both are the same
+    loops): there it failed for the seed below before the simulator's powers went through `minidetra.libm`."""
+    import json
+    import os
+    import subprocess
+    import sys
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:                                                    # numpy < 2: another private layout
+        pytest.skip("this numpy does not list its CPU dispatch targets")
+    avx512 = [f for f in __cpu_dispatch__ if f.startswith("AVX512") or f == "X86_V4"]
+    if not any(__cpu_features__.get(f) for f in avx512):
+        pytest.skip("this CPU has no AVX-512: numpy runs the same loops with and without them")
+    seeds = (SVML_POWER_SEED, SEEDS[0])
+    code = ("import json, sys; sys.path.insert(0, 'tests'); from test_sim import _scene_digests; "
+            f"print(json.dumps([[s, k, v] for (s, k), v in _scene_digests({seeds!r}).items()]))")
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": " ".join(avx512), "OMP_NUM_THREADS": "1"}
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    run = subprocess.run([sys.executable, "-c", code], env=env, cwd=root, capture_output=True, text=True,
+                         check=True)
+    without = {(s, k): v for s, k, v in json.loads(run.stdout.strip().splitlines()[-1])}
+    here = _scene_digests(seeds)
+    assert without.keys() == here.keys()
+    assert [key for key in here if here[key] != without[key]] == []
+
+
 def test_angles_are_wrapped(scenes):
     for scene in scenes.values():
         for angles in (scene["boxes"][:, 4], scene["history"][..., 2], scene["futures"][..., 2],

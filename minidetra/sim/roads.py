@@ -93,7 +93,7 @@ def bezier(p0: np.ndarray, h0: float, p3: np.ndarray, h3: float, samples: int = 
     p1 = p0 + k * np.array([libm.cos(h0), libm.sin(h0)])
     p2 = p3 - k * np.array([libm.cos(h3), libm.sin(h3)])
     u = np.linspace(0.0, 1.0, samples)[:, None]
-    return (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u ** 2 * p2 + u ** 3 * p3
+    return libm.power(1 - u, 3) * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u ** 2 * p2 + libm.power(u, 3) * p3
 
 
 def max_curvature(points: np.ndarray) -> float:

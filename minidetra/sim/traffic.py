@@ -515,7 +515,7 @@ def idm_acceleration(traffic: Traffic, table: LaneTable, gap: np.ndarray, v_lead
     g_star = MIN_GAP + np.maximum(0.0, v * traffic.headway
                                   + v * (v - v_lead) / (2 * np.sqrt(traffic.accel * COMFORT_DECEL)))
     interaction = np.where(np.isfinite(gap), (g_star / np.maximum(gap, 0.1)) ** 2, 0.0)
-    acc = traffic.accel * (1 - (v / v0) ** 4 - interaction)
+    acc = traffic.accel * (1 - libm.power(v / v0, 4) - interaction)     # not ** 4: see minidetra.libm
     return np.clip(acc, -MAX_DECEL, traffic.accel)
 
 
