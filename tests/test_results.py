@@ -74,6 +74,28 @@ def test_reevaluation_reproduces_shipped_json():
     _close(_strip_timing(again), _strip_timing(shipped), 1e-4, "eval")
 
 
+def test_kept_weights_of_the_16_query_record_are_its_recipe_and_reproduce_its_json():
+    """results/queries_16_steps_5000 keeps its weights (the candidate for the next shipped checkpoint): they are
+    weights only, of the recipe its README names (tiny with 16 queries, 5000 steps, seed 0), trained to the last
+    step, and re-evaluating them on data_tiny val gives the eval_val.json beside them."""
+    from minidetra.checkpoint import load_model
+    from minidetra.evaluate import evaluate_checkpoint
+    record = ROOT / "results" / "queries_16_steps_5000"
+    path = record / "model.pt"
+    assert path.stat().st_size <= 10 * 1024 * 1024
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    assert data.get("optimizer") is None and data.get("scheduler") is None
+    _, cfg, raw = load_model(path)
+    tiny = get_config("tiny")
+    assert cfg.model == dataclasses.replace(tiny.model, num_queries=16)
+    assert cfg.train == dataclasses.replace(tiny.train, steps=5000) and raw["step"] == 5000
+    log = [json.loads(line) for line in (record / "train_log.jsonl").read_text().splitlines()]
+    assert log[-1]["step"] == 5000 and [r["step"] for r in log] == list(range(2, 5001, 2))
+    kept = json.loads((record / "eval_val.json").read_text())
+    again = evaluate_checkpoint(path, DATA, "val", baselines=True, bootstrap=1000)
+    _close(_strip_timing(again), _strip_timing(kept), 1e-4, "eval")
+
+
 def test_evaluation_split_is_the_documented_one_and_its_results_are_whole(tmp_path):
     """The evaluation split is not bundled: regenerate a few of its scenes from the shipped manifest (same seed,
     same bytes), and check the shipped evaluations of it: every block, the baselines, intervals around every
@@ -112,7 +134,7 @@ def test_readme_tables_are_the_shipped_json():
     # the experiments' records
     records = ("direction_head", "without_direction_head", "quarter_share_0.5", "steps_2500_seed0", "steps_2500_seed1",
                "steps_2500_seed2", "steps_3500_seed1", "steps_3500_seed2", "steps_3500_seed0_fused",
-               "queries_16")
+               "queries_16", "queries_16_steps_5000")
     for record in records:
         assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
