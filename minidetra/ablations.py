@@ -4,7 +4,8 @@
                                [--val-data DIR] [--split val] [--seeds 0 1 2] [--variant-seeds K]
                                [--device cpu] [--precision fp32]
 
-Every variant is the `tiny` preset with one switch of `ModelConfig` changed (the table below), trained with the
+Every variant is the `tiny` preset with 32 object queries (`ablation_base`) and one switch of `ModelConfig`
+changed (the table below), trained with the
 *same* budget (steps, batch, learning rate) and seeds by `minidetra.train.train`, then evaluated on a split by
 `evaluate_variant`. The full model is trained once per seed, the other variants with the first K seeds: the
 spread of the full model's seeds is the noise floor, and the table gives every variant's mean ± half its range
@@ -19,7 +20,7 @@ unasked: the command stops first and names it (``--replace`` deletes and retrain
 
 Variants (paper row in brackets):
 
-    full              the tiny preset                                        [DeTra]
+    full              the tiny preset, 32 queries                            [DeTra]
     grid_init         P^(0) from a regular grid, not the header              [V1]
     no_refine         every block is fed P^(0) (queries still flow)          [V3]
     no_lidar_attn     no LiDAR cross-attention                               [V4]
@@ -75,13 +76,25 @@ TABLE_KEYS = ("ap@0.3", "ap@0.5", "ap@0.7", "occ_ap", "traj_ap", "mr@1", "mr@6",
               "fde@6", "bfde@6")
 
 
+ABLATION_QUERIES = 32     # object queries of every variant (the tiny preset has 16 since its 5000-step checkpoint)
+
+
+def ablation_base() -> Config:
+    """What every variant changes one switch of: the `tiny` preset with the 32 object queries it had when the
+    shipped grid (`results/ablate1500_v2`) was trained. The preset now has 16 (its shipped checkpoint spends the
+    cheaper step on more steps, `results/queries_16_steps_5000`); the ablation keeps 32, so that its command
+    still makes the shipped table's runs and its budget means what the table says."""
+    cfg = get_config("tiny")
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, num_queries=ABLATION_QUERIES))
+
+
 def variant_config(name: str, steps: int, base: Config | None = None, seed: int | None = None,
                    precision: str | None = None) -> Config:
-    """The `tiny` preset (or `base`) with variant `name`'s model switch, a budget of `steps` steps and (if given)
+    """`ablation_base()` (or `base`) with variant `name`'s model switch, a budget of `steps` steps and (if given)
     another training seed and another training precision (`TrainConfig.precision`)."""
     if name not in VARIANTS:
         raise ValueError(f"unknown ablation variant {name!r}; choose from {sorted(VARIANTS)}")
-    cfg = get_config("tiny") if base is None else base
+    cfg = ablation_base() if base is None else base
     changes = VARIANTS[name][0]
     train = dataclasses.replace(cfg.train, steps=steps, log_every=10, ckpt_every=min(steps, CKPT_EVERY),
                                 seed=cfg.train.seed if seed is None else seed,

@@ -250,8 +250,11 @@ def tiny() -> Config:
       the toy world's targets live within 25.6 m of the ego, and a 128-cell grid keeps a forward+backward pass
       well under a second.
     * C = 48 LiDAR/header channels and K = 2 dynamic-conv kernels instead of 128 and 4, d = 64 instead of 128
-      (keeps the shipped checkpoint under 10 MB); N = 32 queries instead of 400 (toy scenes hold < 20 vehicles).
-    * Fewer heads and graph layers; batch 4 and 3500 steps instead of batch 16 and 240k steps.
+      (keeps the shipped checkpoint under 10 MB); N = 16 queries instead of 400 (the toy world's scenes hold at
+      most 15 vehicles; results/queries_16/README.md: a step costs 1.4x less than with the 32 of before, for the
+      same quality at the same steps).
+    * Fewer heads and graph layers; batch 4 and 5000 steps instead of batch 16 and 240k steps (the minutes the
+      32-query recipe spent on 3500).
     * Training scenes are rotated about the ego at random (`TrainConfig.augment_rotate`), a quarter of them by a
       multiple of 90 degrees (`augment_quarter`); the paper uses no augmentation that it describes.
     * L_init has an L1 term on the header's boxes (`LossConfig.init_l1` = 0.2, the paper's L_init has none): on
@@ -264,14 +267,14 @@ def tiny() -> Config:
     lidar = LidarEncoderConfig(roi_half=WorldConfig.roi_half, voxel_size=0.4, channels=48, pointnet_hidden=32,
                                dynamic_kernels=2, se_reduction=4, dropout=0.1, deform_heads=4, deform_points=4)
     mapc = MapEncoderConfig(width=64, num_layers=3, node_radius=40.0)
-    model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=32, num_modes=6,
+    model = ModelConfig(name="tiny", lidar=lidar, map=mapc, d=64, num_queries=16, num_modes=6,
                         future_steps=10, num_blocks=3, heads=4, ffn_mult=2, header_channels=48,
                         header_tower_layers=2, pre_nms_topk=256, direction_head=True)
     # The shipped checkpoint trains on 2048 generated scenes, each batch randomly rotated about the ego (the toy
     # world's traffic runs mostly along the ego's road; without rotation the detector only knows cars along x):
     # checkpoints/tiny/README.md. Every 2nd step is logged, so that a test can replay the first logged steps in a
     # few seconds.
-    train = TrainConfig(steps=3500, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
+    train = TrainConfig(steps=5000, batch_size=4, lr=8e-4, weight_decay=1e-4, grad_clip=1.0,
                         log_every=2, ckpt_every=250, seed=0, augment_rotate=True, augment_quarter=0.25)
     return Config(model=model, loss=LossConfig(init_l1=0.2, init_direction=0.2), train=train)
 
@@ -284,7 +287,7 @@ def av2() -> Config:
       is not divisible by 16, as the backbone needs; 0.5 m gives a 160 x 160 grid (1.6 x tiny's cells).
     * Map nodes kept within 60 m of the ego instead of 40 m (the paper preset's value): the RoI's corners lie
       56.6 m away.
-    * N = 100 queries instead of 32: the 80 m RoI is 2.4 x tiny's area, and a real street holds more vehicles
+    * N = 100 queries instead of 16: the 80 m RoI is 2.4 x tiny's area, and a real street holds more vehicles
       (the bundled AV2 sample: 16 per scene, where the toy world has about 5); the paper uses 400.
     """
     base = tiny()

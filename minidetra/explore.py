@@ -3,7 +3,7 @@
 
 The predictions are those of `minidetra.evaluate.predict_split`: predictions[i][s] is block i's prediction dict
 of scene s (boxes (N, 5), scores (N,), traj (N, F, Tf, 3), mode_probs (N, F); ego frame at t = 0, metres).
-Only detections with a score of at least `min_score` are drawn (the model keeps N = 32 queries per scene, most
+Only detections with a score of at least `min_score` are drawn (the model keeps N = 16 queries per scene, most
 of them near-duplicates with low scores).
 """
 from __future__ import annotations

@@ -36,7 +36,7 @@ nothing after the last good checkpoint is saved. A checkpoint that cannot be wri
 with one line naming the file and the reason; the previous ``last.pt`` is kept. Every scene of the split is
 loaded and checked before step 1, so a bad scene stops the run before any step is spent.
 
-Differences from the paper: batch 4 and 3500 steps at `tiny` instead of batch 16 and 240k steps, on scenes
+Differences from the paper: batch 4 and 5000 steps at `tiny` instead of batch 16 and 240k steps, on scenes
 rotated about the ego at random (`TrainConfig.augment_rotate`; the paper describes no augmentation); AdamW's weight
 decay is applied to weight matrices and conv kernels only, not to biases, norms and the query parameters
 (the nanoGPT convention; the paper does not say). No learning-rate warm-up (the paper mentions none).

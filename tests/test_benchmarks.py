@@ -48,6 +48,11 @@ def test_bench_train_keeps_its_options(monkeypatch, tmp_path, capsys):
     assert calls["bench_train"] == (tmp_path, 2, 1, ckpt)                 # data, threads, steps, checkpoint
     assert calls["compare"] == ("HEAD~1", tmp_path, 2, 1)                  # rev, data, threads, steps
     assert cli.main(["bench", "--steps", "1", "train"]) == 0               # options may come first
+    queries = {}
+    monkeypatch.setattr(train, "bench_train", lambda *a, **kw: queries.setdefault("bench_train", kw) and {})
+    monkeypatch.setattr(train, "compare", lambda *a, **kw: queries.setdefault("compare", kw) and {})
+    assert cli.main(["bench", "train", "--steps", "1", "--queries", "32", "--compare", "HEAD~1"]) == 0
+    assert queries == {"bench_train": {"num_queries": 32}, "compare": {"num_queries": 32}}   # the same model in both
     assert "=== train" in capsys.readouterr().out
 
 

@@ -14,7 +14,7 @@ import torch
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from minidetra.ablations import DEFAULT_VARIANTS, TABLE_KEYS, VARIANTS, variant_config  # noqa: E402
+from minidetra.ablations import DEFAULT_VARIANTS, TABLE_KEYS, VARIANTS, ablation_base, variant_config  # noqa: E402
 from minidetra.baselines import (VelocityConfig, cascade_prediction, constant_velocity_traj,  # noqa: E402
                                  trail_speed)
 from minidetra.config import get_config, to_dict  # noqa: E402
@@ -74,28 +74,6 @@ def test_reevaluation_reproduces_shipped_json():
     _close(_strip_timing(again), _strip_timing(shipped), 1e-4, "eval")
 
 
-def test_kept_weights_of_the_16_query_record_are_its_recipe_and_reproduce_its_json():
-    """results/queries_16_steps_5000 keeps its weights (the candidate for the next shipped checkpoint): they are
-    weights only, of the recipe its README names (tiny with 16 queries, 5000 steps, seed 0), trained to the last
-    step, and re-evaluating them on data_tiny val gives the eval_val.json beside them."""
-    from minidetra.checkpoint import load_model
-    from minidetra.evaluate import evaluate_checkpoint
-    record = ROOT / "results" / "queries_16_steps_5000"
-    path = record / "model.pt"
-    assert path.stat().st_size <= 10 * 1024 * 1024
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    assert data.get("optimizer") is None and data.get("scheduler") is None
-    _, cfg, raw = load_model(path)
-    tiny = get_config("tiny")
-    assert cfg.model == dataclasses.replace(tiny.model, num_queries=16)
-    assert cfg.train == dataclasses.replace(tiny.train, steps=5000) and raw["step"] == 5000
-    log = [json.loads(line) for line in (record / "train_log.jsonl").read_text().splitlines()]
-    assert log[-1]["step"] == 5000 and [r["step"] for r in log] == list(range(2, 5001, 2))
-    kept = json.loads((record / "eval_val.json").read_text())
-    again = evaluate_checkpoint(path, DATA, "val", baselines=True, bootstrap=1000)
-    _close(_strip_timing(again), _strip_timing(kept), 1e-4, "eval")
-
-
 def test_evaluation_split_is_the_documented_one_and_its_results_are_whole(tmp_path):
     """The evaluation split is not bundled: regenerate a few of its scenes from the shipped manifest (same seed,
     same bytes), and check the shipped evaluations of it: every block, the baselines, intervals around every
@@ -134,7 +112,7 @@ def test_readme_tables_are_the_shipped_json():
     # the experiments' records
     records = ("direction_head", "without_direction_head", "quarter_share_0.5", "steps_2500_seed0", "steps_2500_seed1",
                "steps_2500_seed2", "steps_3500_seed1", "steps_3500_seed2", "steps_3500_seed0_fused",
-               "queries_16", "queries_16_steps_5000")
+               "queries_16", "steps_3500_seed0")
     for record in records:
         assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
@@ -163,15 +141,16 @@ def test_first_logged_training_steps_reproduce(tmp_path):
     assert tc.log_every == 2
     manifest = json.loads((SHIPPED / "train_manifest.json").read_text())
     shipped = [json.loads(line) for line in (SHIPPED / "train_log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in shipped[:2]] == [2, 4] and shipped[-1]["step"] == tc.steps
+    assert [r["step"] for r in shipped] == list(range(2, tc.steps + 1, 2))        # each logged step once
 
     # The shipped run used 2 threads (checkpoints/tiny/README.md). Float sums are split differently at another
     # thread count, and after a few steps such last-bit differences change which header boxes survive NMS (an
     # earlier checkpoint, trained at 2 threads and replayed at 1: step 2 agreed to 1e-4, step 4's box L1 differed
-    # by ~2 %); at the run's own thread count, on the AVX-512 machine it was trained on, the replay agrees
-    # to 1e-5. Another CPU runs other torch kernels, which round differently: on an AVX2-only AMD EPYC, step 2's
-    # losses agreed to 5e-6 and its gradient norm to 1.1e-4, step 4's values to 2.5e-3. Hence the tolerances:
-    # at step 2 1e-4 for the losses and 1e-3 for the gradient norm, at step 4 1e-2.
+    # by ~2 %); at the run's own thread count, on the machine it was trained on, a replay agrees to 1e-5. Another
+    # CPU runs other torch kernels, which round differently: the shipped log's first steps were made on an
+    # AVX2-only AMD EPYC, and replayed on an AVX-512 EPYC step 2's losses agreed to 4.2e-6 and its gradient norm
+    # to 8e-8, step 4's values to 7.8e-3 (the checkpoint before, the other way round: 5e-6, 1.1e-4 and 2.5e-3).
+    # Hence the tolerances: at step 2 1e-4 for the losses and 1e-3 for the gradient norm, at step 4 1e-2.
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -294,7 +273,10 @@ def test_ablation_table_lists_every_variant():
 
 
 def test_variant_configs_change_one_switch():
-    base = get_config("tiny")
+    """Every variant is the tiny preset with the 32 queries of the shipped grid and its one switch."""
+    tiny = get_config("tiny")
+    base = ablation_base()
+    assert base.model == dataclasses.replace(tiny.model, num_queries=32) and base.train == tiny.train
     for name in VARIANTS:
         cfg = variant_config(name, 7)
         assert cfg.train.steps == 7 and cfg.train.seed == base.train.seed and cfg.loss == base.loss
@@ -641,7 +623,7 @@ def test_long_ablation_state_is_what_its_command_collects():
     # branch (ModelConfig.direction_head): its rows are the jobs of the tiny preset of then, and so not jobs of
     # today's preset (notebook 11 says so). A run without the branch ignores init_direction, and the rows hold its
     # default.
-    tiny = get_config("tiny")
+    tiny = ablation_base()
     before = dataclasses.replace(tiny, model=dataclasses.replace(tiny.model, direction_head=False),
                                  loss=dataclasses.replace(tiny.loss, init_l1=0.0, init_direction=1.0),
                                  train=dataclasses.replace(tiny.train, augment_quarter=0.0))

@@ -80,9 +80,10 @@ def _train(args: argparse.Namespace) -> None:
     check_precision(precision, resolve_device(device))                 # one line before anything is printed
     print("\n=== train", flush=True)
     where = {} if (device, precision) == ("cpu", "fp32") else {"device": device, "precision": precision}
-    print_report(bench_train(args.data, threads, steps, args.checkpoint, **where))
+    queries = {} if args.queries is None else {"num_queries": args.queries}
+    print_report(bench_train(args.data, threads, steps, args.checkpoint, **where, **queries))
     if args.compare is not None:
-        print_compare(compare(args.compare, args.data, threads, steps), threads, steps)
+        print_compare(compare(args.compare, args.data, threads, steps, **queries), threads, steps)
 
 
 def _scaling(args: argparse.Namespace) -> None:
@@ -115,7 +116,7 @@ SUITES: dict[str, Suite] = {
     "encoders": Suite(_encoders, ("threads", "repeats", "preset", "no_backward")),
     "attention": Suite(_attention, ("threads", "repeats", "preset", "no_memory", "memory_budget_gb")),
     "model": Suite(_model, ("threads", "preset", "checkpoint")),
-    "train": Suite(_train, ("threads", "steps", "checkpoint", "compare", "device", "precision")),
+    "train": Suite(_train, ("threads", "steps", "checkpoint", "compare", "queries", "device", "precision")),
     "scaling": Suite(_scaling, ("threads", "steps")),
     "metrics": Suite(_metrics, ("threads", "scenes", "blocks", "queries")),
     "data": Suite(_data, ("scenes", "batch")),
@@ -154,7 +155,9 @@ def add_bench_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes", type=int, metavar="N",
                    help="scenes scored (metrics; default 40) or generated (data; 100)")
     p.add_argument("--blocks", type=int, metavar="N", help="blocks of predictions scored (metrics; default 4)")
-    p.add_argument("--queries", type=int, metavar="N", help="detections per scene and block (metrics; default 32)")
+    p.add_argument("--queries", type=int, metavar="N",
+                   help="detections per scene and block (metrics; default 32); object queries of the model timed "
+                        "(train; default the preset's)")
     p.add_argument("--batch", type=int, metavar="N", help="scenes loaded and collated per call (data; default 8)")
     p.add_argument("--device", choices=DEVICES, help="where to time the training step: auto, cpu (default), cuda, "
                                                      "mps (train)")

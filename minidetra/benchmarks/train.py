@@ -1,7 +1,7 @@
 """Where the time of one `tiny` training step goes.
 
     python -m minidetra bench train [--data DIR] [--threads 2] [--steps 5] [--checkpoint CKPT] [--compare REV]
-                                    [--device cpu] [--precision fp32]
+                                    [--queries N] [--device cpu] [--precision fp32]
 
 Prints, for the real training step of `minidetra.train` (a batch of the preset's size, augmented as in
 training, forward, loss, backward, gradient clipping, AdamW, schedule):
@@ -26,6 +26,10 @@ training, forward, loss, backward, gradient clipping, AdamW, schedule):
 (`minidetra.devices`: bf16 autocasts the forward pass, the loss stays fp32); the matmul rate is then the device's at
 that precision (bf16 products for bf16), and on a GPU every stamp waits for the device (`torch.cuda.synchronize`).
 
+``--queries N`` times the preset with N object queries instead of its own (`ModelConfig.num_queries`), in both
+trees with ``--compare``: the tiny preset had 32 until its checkpoint was retrained with 16, so ``--queries 32``
+compares a revision from before with the same model.
+
 ``--checkpoint`` starts from trained weights: a trained header keeps many overlapping boxes near each car, so NMS
 and matching cost more than with the untrained weights of the default.
 
@@ -33,6 +37,7 @@ This is a benchmark, not a test: nothing here asserts. Speed figures belong here
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import statistics
@@ -49,7 +54,7 @@ from minidetra.config import get_config
 
 # The step that --compare times in both trees: only names every revision of minidetra has had since the first.
 _COMPARE_STEP = r"""
-import json, sys, time, torch
+import dataclasses, json, sys, time, torch
 from minidetra.config import get_config
 from minidetra.data.dataset import SceneDataset, collate_scenes
 from minidetra.losses import total_loss
@@ -59,6 +64,8 @@ from minidetra.train import build_optimizer
 data, steps, threads = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 torch.set_num_threads(threads)
 cfg = get_config("tiny"); torch.manual_seed(0)
+if len(sys.argv) > 4:
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, num_queries=int(sys.argv[4])))
 model = DeTra(cfg.model).train(); opt = build_optimizer(model, cfg.train)
 ds = SceneDataset(data, "train", transform=LaneGraphTransform(cfg.model.map))
 bs = cfg.train.batch_size
@@ -73,6 +80,13 @@ for batch in batches[1:]:
     t = time.perf_counter(); step(batch); times.append(time.perf_counter() - t)
 print(json.dumps({"step_s": sorted(times)[len(times) // 2], "batch_size": bs}))
 """
+
+
+def with_queries(cfg, num_queries: int | None):
+    """`cfg` with `num_queries` object queries (None: as it is)."""
+    if num_queries is None:
+        return cfg
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, num_queries=num_queries))
 
 
 def matmul_rate(threads: int, n: int = 2048, repeats: int = 3, device: torch.device | str = "cpu",
@@ -129,9 +143,11 @@ class StageClock:
 
 
 def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path | None = None,
-                device: str | torch.device = "cpu", precision: str = "fp32") -> dict:
+                device: str | torch.device = "cpu", precision: str = "fp32",
+                num_queries: int | None = None) -> dict:
     """Time `steps` training steps stage by stage (after one warm-up step) and count their FLOPs; the weights are
-    the seeded initial ones, or a tiny `checkpoint`'s; on `device`, in `precision` ("fp32" or "bf16")."""
+    the seeded initial ones, or a tiny `checkpoint`'s; on `device`, in `precision` ("fp32" or "bf16"); with
+    `num_queries` object queries instead of the preset's."""
     from torch.utils.flop_counter import FlopCounterMode
 
     from minidetra.data.augment import SceneAugment
@@ -145,7 +161,7 @@ def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path |
     device = resolve_device(device) if isinstance(device, str) else device
     check_precision(precision, device)
     torch.set_num_threads(threads)
-    cfg = get_config("tiny")
+    cfg = with_queries(get_config("tiny"), num_queries)
     tc = cfg.train
     torch.manual_seed(tc.seed)
     model = DeTra(cfg.model).train()
@@ -205,20 +221,23 @@ def bench_train(data: Path, threads: int = 2, steps: int = 5, checkpoint: Path |
             "gflop_per_s": gflop / stages["step"], "matmul_gflop_per_s": rate}
 
 
-def compare(rev: str, data: Path, threads: int = 2, steps: int = 5, rounds: int = 2) -> dict:
-    """scenes/s of git revision `rev` and of the working tree, measured alternately in fresh processes."""
+def compare(rev: str, data: Path, threads: int = 2, steps: int = 5, rounds: int = 2,
+            num_queries: int | None = None) -> dict:
+    """scenes/s of git revision `rev` and of the working tree, measured alternately in fresh processes; with
+    `num_queries` object queries in both instead of each tree's preset's."""
     root = Path(__file__).resolve().parents[2]
     with tempfile.TemporaryDirectory(prefix="minidetra-bench-") as tmp:
         old = Path(tmp) / "tree"
         subprocess.run(["git", "-C", str(root), "worktree", "add", "--detach", str(old), rev], check=True,
                        capture_output=True)
+        queries = [] if num_queries is None else [str(num_queries)]
         try:
             times: dict[str, list[float]] = {rev: [], "working tree": []}
             for _ in range(rounds):
                 for name, tree in ((rev, old), ("working tree", root)):
                     env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": str(threads)}
                     done = subprocess.run([sys.executable, "-c", _COMPARE_STEP, str(Path(data).resolve()),
-                                           str(steps), str(threads)], cwd=tree, env=env, check=True,
+                                           str(steps), str(threads)] + queries, cwd=tree, env=env, check=True,
                                           capture_output=True, text=True)
                     times[name].append(json.loads(done.stdout.strip().splitlines()[-1])["step_s"])
         finally:
