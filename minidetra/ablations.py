@@ -82,7 +82,7 @@ ABLATION_QUERIES = 32     # object queries of every variant (the tiny preset has
 def ablation_base() -> Config:
     """What every variant changes one switch of: the `tiny` preset with the 32 object queries it had when the
     shipped grid (`results/ablate1500_v2`) was trained. The preset now has 16 (its shipped checkpoint spends the
-    cheaper step on more steps, `results/queries_16_steps_5000`); the ablation keeps 32, so that its command
+    cheaper step on more steps, `checkpoints/tiny/README.md`); the ablation keeps 32, so that its command
     still makes the shipped table's runs and its budget means what the table says."""
     cfg = get_config("tiny")
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, num_queries=ABLATION_QUERIES))

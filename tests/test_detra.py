@@ -32,7 +32,7 @@ def scenes():
 
 
 def test_both_presets_build():
-    for name, (n, f, t, d, b) in {"tiny": (32, 6, 11, 64, 3), "paper": (400, 6, 11, 128, 3)}.items():
+    for name, (n, f, t, d, b) in {"tiny": (16, 6, 11, 64, 3), "paper": (400, 6, 11, 128, 3)}.items():
         model = DeTra(get_config(name).model)
         assert model.query_volume.mode_params.shape == (1, f, 1, d)
         assert model.query_volume.time_params.shape == (1, 1, t, d)
