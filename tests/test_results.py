@@ -112,7 +112,7 @@ def test_readme_tables_are_the_shipped_json():
     # the experiments' records
     records = ("direction_head", "without_direction_head", "quarter_share_0.5", "steps_2500_seed0", "steps_2500_seed1",
                "steps_2500_seed2", "steps_3500_seed1", "steps_3500_seed2", "steps_3500_seed0_fused",
-               "queries_16", "steps_3500_seed0")
+               "queries_16", "steps_3500_seed0", "steps_5000_seed1")
     for record in records:
         assert main([str(ROOT / "results" / record / "README.md"), "--check"]) == 0
 
