@@ -3,8 +3,9 @@
 `python -m minidetra bench metrics [--scenes 40] [--blocks 4] [--queries 32] [--threads 1]` builds a split
 of synthetic scenes (up to 18 ground-truth vehicles, as in the toy world) and, per block, `queries` noisy
 detections with F = 6 forecasts (32: the `tiny` preset's N before it went to 16, twice today's); it prints the
-seconds of one `evaluate_blocks` call and its share per metric family for one block. Targets come from `--data DIR/val` when that folder holds a
-dataset. Times are medians per call from `timing.time_call` (one warm-up call, then at least one timed call).
+seconds of one `evaluate_blocks` call and its share per metric family for one block. Targets come from
+`--data DIR/val` when that folder holds a dataset. Times are medians per call from `timing.time_call` (one
+warm-up call, then at least one timed call).
 """
 from __future__ import annotations
 
